@@ -1,0 +1,441 @@
+"""Scene + map -> PDMWorld, and the parallel, resumable build of a split's metric cache.
+
+This is NAVSIM's `MetricCacheProcessor` (pdm_score.md §2): the ego state and the ground-truth boxes of frames
+current .. current+10 at their nominal 2 Hz times (the scorer derives the 10 Hz occupancy of each metric version
+from them), PDM-Closed's drivable-area map (roadblocks, their lanes, roadblock connectors' lane connectors,
+intersections, carparks within the 200 m square around the ego centre), the route as PDM-Closed corrects it, the
+centerline found by Dijkstra over the corrected route's lanes, the starting lane's speed limit, the red on-route
+lane connectors per frame, the logged ego history and future (v2), and PDM-Closed's 5 s reference trajectory.
+
+The build runs one task per (log, chunk of tokens) in a process pool (each worker opens only that log), shows a
+progress bar, skips entries already cached with the current version, writes each file atomically (so an
+interrupted build resumes) and records every token that could not be built, with the reason, in the cache
+(`MetricCache.build_failures`), which the evaluator reports instead of a bare "missing".
+"""
+
+from __future__ import annotations
+
+import heapq
+import time
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from navsim_io.geometry import relative_to_absolute_points, rotate_vectors, wrap_angle
+from navsim_io.maps.layers import SemanticMapLayer
+from navsim_io.pdm.ego import REAR_AXLE_TO_CENTER, footprint_coords
+from navsim_io.pdm.evaluation import process_pool_context
+from navsim_io.pdm.metric_cache import MetricCache, save_world
+from navsim_io.pdm.world import AGENT_TYPES, OBJECT_TYPES, STATE_SIZE, AgentTracks, MapPolygon, PDMWorld
+from navsim_io.scene import Scene, SceneFilter, SceneLoader, SensorConfig
+
+MAP_RADIUS_M = 100.0  # PDMDrivableMap.from_simulation: a 200 m square around the ego centre
+OBSERVATION_FRAMES = 11  # 2 Hz frames current .. current + 10 (5 s, the v1.1 horizon; v2 uses the first 9)
+HUMAN_POSES = 8  # v2 human filter: the logged 4 s future at 0.5 s
+ROUTE_WINDOW = 30  # Dijkstra target: last roadblock of a 30-roadblock window
+BACKWARD_DEPTH, FORWARD_DEPTH = 15, 30  # route correction BFS depths
+CANDIDATE_HEADING_ERROR, CANDIDATE_DISPLACEMENT_M = np.pi / 4.0, 3.0
+LOOP_OVERLAP_M2 = 1.0
+L = SemanticMapLayer
+
+
+# ------------------------------------------------------------------------------------------------ scene -> world
+
+
+def ego_state_vector(ego_status) -> np.ndarray:
+    """NAVSIM's 11-entry state at a frame: global rear-axle pose, body-frame velocity and acceleration, rest 0."""
+    state = np.zeros(STATE_SIZE)
+    state[0:3] = np.asarray(ego_status.ego_pose, dtype=np.float64)
+    state[3:5] = np.asarray(ego_status.ego_velocity, dtype=np.float64)
+    state[5:7] = np.asarray(ego_status.ego_acceleration, dtype=np.float64)
+    return state
+
+
+def agent_tracks(scene: Scene, num_frames: int = OBSERVATION_FRAMES) -> AgentTracks:
+    """GT boxes of frames current .. current + num_frames - 1 (as many as the scene has) in the global frame."""
+    start = scene.scene_metadata.num_history_frames - 1
+    frames = scene.frames[start: start + num_frames]
+    token_index: dict[str, int] = {}
+    types: list[str] = []
+    per_frame = []
+    for frame in frames:
+        anns = frame.annotations
+        if anns is None:
+            raise ValueError(f"token {frame.token}: frame has no annotations ('anns'); it cannot be scored")
+        for name, track in zip(anns.names, anns.track_tokens):
+            if str(name) not in OBJECT_TYPES:
+                raise ValueError(f"token {frame.token}: annotation of track {track} has unknown category "
+                                 f"{name!r} (field anns.gt_names; expected one of {OBJECT_TYPES})")
+            if track not in token_index:
+                token_index[track] = len(token_index)
+                types.append(str(name))
+        per_frame.append(anns)
+    k, n = len(frames), len(token_index)
+    boxes, velocities, present = np.zeros((k, n, 6)), np.zeros((k, n, 2)), np.zeros((k, n), dtype=bool)
+    for i, (frame, anns) in enumerate(zip(frames, per_frame)):
+        if not len(anns.track_tokens):
+            continue
+        pose = np.asarray(frame.ego_status.ego_pose, dtype=np.float64)
+        cols = np.array([token_index[t] for t in anns.track_tokens])
+        local = np.asarray(anns.boxes, dtype=np.float64)
+        boxes[i, cols, 0:2] = relative_to_absolute_points(pose, local[:, 0:2])
+        boxes[i, cols, 2] = wrap_angle(local[:, 6] + pose[2])
+        boxes[i, cols, 3:6] = local[:, 3:6]
+        moving = np.array([types[c] in AGENT_TYPES for c in cols])  # static objects carry no velocity
+        vel = rotate_vectors(np.asarray(anns.velocity_3d, dtype=np.float64)[:, 0:2], pose[2])
+        velocities[i, cols] = np.where(moving[:, None], vel, 0.0)
+        present[i, cols] = True
+    return AgentTracks(list(token_index), types, boxes, velocities, present)
+
+
+def map_polygons(map_api, ego_state: np.ndarray, radius: float = MAP_RADIUS_M) -> list[MapPolygon]:
+    """PDM-Closed's drivable-area map around the ego box centre, as MapPolygons."""
+    centre = ego_state[:2] + REAR_AXLE_TO_CENTER * np.array([np.cos(ego_state[2]), np.sin(ego_state[2])])
+    return [MapPolygon(entry.id, entry.layer.name.lower(), entry.polygon)
+            for entry in map_api.get_drivable_area_map(centre, radius)]
+
+
+def load_route_blocks(map_api, roadblock_ids, token: str) -> list:
+    """Route roadblocks in order, de-duplicated; each id is a ROADBLOCK, else a ROADBLOCK_CONNECTOR."""
+    blocks = []
+    for block_id in dict.fromkeys(str(i) for i in roadblock_ids):
+        block = map_api.get_map_object(block_id, L.ROADBLOCK) or map_api.get_map_object(block_id,
+                                                                                        L.ROADBLOCK_CONNECTOR)
+        if block is None:
+            raise ValueError(f"token {token}: route roadblock id {block_id} (field roadblock_ids) is neither a "
+                             f"roadblock nor a roadblock connector of map {map_api.map_name}")
+        blocks.append(block)
+    return blocks
+
+
+def _nearest_baseline_errors(lane, pose: np.ndarray) -> tuple[float, float]:
+    """(displacement, |heading error|) of the lane baseline point nearest to the pose."""
+    path = lane.baseline_path
+    distances = np.hypot(path[:, 0] - pose[0], path[:, 1] - pose[1])
+    i = int(np.argmin(distances))
+    return float(distances[i]), float(abs(wrap_angle(path[i, 2] - pose[2])))
+
+
+def starting_block(map_api, pose: np.ndarray, route_ids: list[str]):
+    """The block the ego starts in and the candidate blocks (route_utils.get_current_roadblock_candidates)."""
+    layers = (L.ROADBLOCK, L.ROADBLOCK_CONNECTOR)
+    proximal = map_api.get_proximal_map_objects(pose[:2], 1.0, layers)
+    candidates = proximal[L.ROADBLOCK] + proximal[L.ROADBLOCK_CONNECTOR]
+    if not candidates:
+        for layer in layers:
+            nearest_id, _ = map_api.get_distance_to_nearest_map_object(pose[:2], layer)
+            block = None if nearest_id is None else map_api.get_map_object(nearest_id, layer)
+            if block is not None:
+                candidates.append(block)
+    if not candidates:
+        raise ValueError("no roadblock or roadblock connector near the ego")
+    displacement = []
+    valid, valid_on_route = [], []
+    for block in candidates:
+        errors = [_nearest_baseline_errors(lane, pose) for lane in block.interior_edges]
+        best = min(errors, default=(np.inf, np.inf))
+        displacement.append(best[0])
+        if best[1] < CANDIDATE_HEADING_ERROR and best[0] < CANDIDATE_DISPLACEMENT_M:
+            valid.append((best[0], block))
+            if block.id in route_ids:
+                valid_on_route.append((best[0], block))
+    for group in (valid_on_route, valid):
+        if group:
+            best_index = int(np.argmin([d for d, _ in group]))
+            return group[best_index][1], [b for _, b in group]
+    return candidates[int(np.argmin(displacement))], candidates
+
+
+def _bfs(start, targets: set[str], forward: bool, max_depth: int) -> list | None:
+    """Shortest block path start -> any target over outgoing (or incoming) edges, within max_depth edges."""
+    parents = {start.id: None}
+    blocks = {start.id: start}
+    queue = deque([(start, 0)])
+    while queue:
+        block, depth = queue.popleft()
+        if block.id in targets and block.id != start.id:
+            path = []
+            node = block.id
+            while node is not None:
+                path.append(blocks[node])
+                node = parents[node]
+            return path[::-1]
+        if depth >= max_depth:
+            continue
+        for nxt in (block.outgoing_edges if forward else block.incoming_edges):
+            if nxt.id not in parents:
+                parents[nxt.id] = block.id
+                blocks[nxt.id] = nxt
+                queue.append((nxt, depth + 1))
+    return None
+
+
+def correct_route(map_api, pose: np.ndarray, blocks: list) -> list:
+    """PDM-Closed's route_roadblock_correction: start on route, connected consecutive blocks, no loops."""
+    if not blocks:
+        return blocks
+    route = list(blocks)
+    start, candidates = starting_block(map_api, pose, [b.id for b in route])
+    if start.id not in {b.id for b in route}:
+        # Fix 1: ego off route. Backward from the first route block to a candidate, else forward to the route.
+        back = _bfs(route[0], {c.id for c in candidates}, forward=False, max_depth=BACKWARD_DEPTH)
+        if back is not None:
+            route = back[::-1][:-1] + route
+        else:
+            ahead = _bfs(start, {b.id for b in route[:3]}, forward=True, max_depth=FORWARD_DEPTH)
+            if ahead is not None:
+                end = [b.id for b in route].index(ahead[-1].id)
+                route = ahead + route[end + 1:]
+    # Fix 2: bridge consecutive blocks that are not connected.
+    fixed = [route[0]]
+    for prev, nxt in zip(route, route[1:]):
+        if prev.id not in {b.id for b in nxt.incoming_edges}:
+            bridge = _bfs(prev, {nxt.id}, forward=True, max_depth=FORWARD_DEPTH)
+            if bridge is not None and len(bridge) >= 3:
+                fixed.extend(bridge[1:-1])
+        fixed.append(nxt)
+    # Fix 3: cut at the first connector overlapping an earlier connector by more than 1 m^2.
+    connectors = []
+    for i, block in enumerate(fixed):
+        if block.layer == L.ROADBLOCK_CONNECTOR:
+            if any(block.polygon.intersection(c.polygon).area > LOOP_OVERLAP_M2 for c in connectors):
+                return fixed[:i]
+            connectors.append(block)
+    return fixed
+
+
+def starting_lane(route_lanes: list, state: np.ndarray):
+    """PDM-Closed's _get_starting_lane: lane containing the rear axle with the smallest heading error, else the
+    first lane containing the box centre, else the lane closest to the ego footprint."""
+    axle = shapely.Point(state[0], state[1])
+    containing = [lane for lane in route_lanes if lane.polygon.contains(axle)]
+    if containing:
+        errors = [_nearest_baseline_errors(lane, state)[1] for lane in containing]
+        return containing[int(np.argmin(errors))]
+    centre = state[:2] + REAR_AXLE_TO_CENTER * np.array([np.cos(state[2]), np.sin(state[2])])
+    footprint = shapely.Polygon(footprint_coords(state[None])[0, :4])
+    best, best_distance = None, np.inf
+    for lane in route_lanes:
+        if lane.polygon.contains(shapely.Point(*centre)):
+            return lane
+        distance = lane.polygon.distance(footprint)
+        if distance < best_distance:
+            best, best_distance = lane, distance
+    return best
+
+
+def dijkstra_centerline(start_lane, route_blocks: list, route_lane_ids: set[str]) -> list:
+    """Lanes from the starting lane to the last roadblock of the 30-block window (Dijkstra over outgoing route
+    lanes, cost = baseline length); if unreachable, to the deepest, then cheapest, expanded lane."""
+    block_ids = [b.id for b in route_blocks]
+    start_block = start_lane.parent.id
+    first = block_ids.index(start_block) if start_block in block_ids else 0
+    target = route_blocks[first: first + ROUTE_WINDOW][-1].id
+    dist = {start_lane.id: start_lane.baseline_length}
+    depth = {start_lane.id: 1}
+    parent = {start_lane.id: None}
+    lanes = {start_lane.id: start_lane}
+    heap = [(dist[start_lane.id], 0, start_lane.id)]
+    expanded: list[str] = []
+    counter = 1
+    goal = None
+    while heap:
+        d, _, lane_id = heapq.heappop(heap)
+        if d > dist[lane_id] or lane_id in expanded:
+            continue
+        lane = lanes[lane_id]
+        if lane.parent.id == target:
+            goal = lane_id
+            break
+        expanded.append(lane_id)
+        for nxt in lane.outgoing_edges:
+            if nxt.id not in route_lane_ids:
+                continue
+            alt = d + nxt.baseline_length
+            if alt < dist.get(nxt.id, np.inf):
+                dist[nxt.id], depth[nxt.id], parent[nxt.id], lanes[nxt.id] = alt, depth[lane_id] + 1, lane_id, nxt
+                heapq.heappush(heap, (alt, counter, nxt.id))
+                counter += 1
+    if goal is None:
+        deepest = max(depth[i] for i in expanded)
+        goal = min((dist[i], i) for i in expanded if depth[i] == deepest)[1]
+    path = []
+    while goal is not None:
+        path.append(lanes[goal])
+        goal = parent[goal]
+    return path[::-1]
+
+
+def red_light_ids(scene: Scene, route_lane_ids: set[str], num_frames: int = OBSERVATION_FRAMES) -> list[list[str]]:
+    """Per 2 Hz frame from the current one, the RED lane connectors of the (uncorrected) route's lanes."""
+    start = scene.scene_metadata.num_history_frames - 1
+    return [[str(int(cid)) for cid, is_red in frame.traffic_lights if is_red and str(int(cid)) in route_lane_ids]
+            for frame in scene.frames[start: start + num_frames]]
+
+
+def build_world(scene: Scene, with_reference: bool = True, map_api=None, metric: str = "v1.1") -> PDMWorld:
+    """The metric-cache entry of one scene (see the module docstring); the reference is `metric`'s PDM-Closed."""
+    meta = scene.scene_metadata
+    current = scene.frames[meta.num_history_frames - 1]
+    token = meta.initial_token
+    map_api = scene.map_api if map_api is None else map_api
+    state = ego_state_vector(current.ego_status)
+    given_blocks = load_route_blocks(map_api, current.roadblock_ids, token)
+    if not given_blocks:
+        raise ValueError(f"token {token}: current frame has no route (field roadblock_ids is empty)")
+    uncorrected_lanes = {lane.id for b in given_blocks for lane in b.interior_edges}
+    blocks = correct_route(map_api, state, given_blocks)
+    route_lanes = [lane for b in blocks for lane in b.interior_edges]
+    lane_ids = {lane.id for lane in route_lanes}
+    start = starting_lane(route_lanes, state)
+    if start is None:
+        raise ValueError(f"token {token}: the corrected route has no lanes")
+    centerline = np.concatenate([lane.baseline_path for lane in dijkstra_centerline(start, blocks, lane_ids)])
+    history = scene.frames[: meta.num_history_frames - 1]
+    future_available = len(scene.frames) - meta.num_history_frames
+    red = red_light_ids(scene, uncorrected_lanes)
+    polygons = map_polygons(map_api, state)
+    # NAVSIM takes a red light's polygon from the route's lane connector wherever it is; a connector beyond the
+    # 200 m square is out of reach in 5 s, but the world must still hold its polygon.
+    known = {p.id for p in polygons}
+    for connector_id in sorted({i for ids in red for i in ids} - known):
+        polygons.append(MapPolygon(connector_id, "lane_connector",
+                                   map_api.get_map_object(connector_id, L.LANE_CONNECTOR).polygon))
+    world = PDMWorld(
+        token=token,
+        ego_state=state,
+        timestamp_us=int(current.timestamp),
+        agents=agent_tracks(scene),
+        map_polygons=polygons,
+        centerline=centerline,
+        route_lane_ids=[lane.id for lane in route_lanes],
+        speed_limit_mps=start.speed_limit_mps,
+        red_light_ids=red,
+        human_poses=scene.get_future_trajectory(HUMAN_POSES).poses if future_available >= HUMAN_POSES else None,
+        human_interval_s=0.5,
+        history_times_s=-0.5 * np.arange(len(history), 0, -1) if history else None,
+        history_states=np.stack([ego_state_vector(f.ego_status) for f in history]) if history else None,
+    )
+    if with_reference:
+        from navsim_io.pdm.closed_planner import plan
+
+        poses, times = plan(world, metric)
+        world.reference_poses, world.reference_times_s = np.asarray(poses), np.asarray(times)
+    return world
+
+
+# ------------------------------------------------------------------------------------------------ the build
+
+
+@dataclass(frozen=True)
+class LoaderSpec:
+    """How to open a split's SceneLoader, picklable so each worker process opens its own (one log at a time)."""
+
+    data_path: Path
+    sensor_blobs_path: Path
+    scene_filter: SceneFilter
+    maps_root: Path | None = None
+
+    def open(self, sensor_config: SensorConfig | None = None, log_names: list[str] | None = None) -> SceneLoader:
+        scene_filter = self.scene_filter
+        if log_names is not None:
+            from dataclasses import replace
+
+            scene_filter = replace(scene_filter, log_names=log_names, max_scenes=None)
+        return SceneLoader(self.data_path, self.sensor_blobs_path, scene_filter, sensor_config, self.maps_root)
+
+
+@dataclass
+class BuildReport:
+    built: int = 0
+    reused: int = 0
+    failed: dict[str, str] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        rate = f", {self.built / self.seconds:.1f} scenes/s" if self.built and self.seconds > 0 else ""
+        text = f"{self.built} built, {self.reused} reused, {len(self.failed)} failed ({self.seconds:.1f} s{rate})"
+        for token, error in list(self.failed.items())[:5]:
+            text += f"\n  build failed {token}: {error}"
+        return text
+
+
+_WORKER_LOADER: dict = {}
+
+
+def _build_chunk(spec: LoaderSpec, cache_root: str, metric: str, log_name: str,
+                 tokens: list[str]) -> list[tuple[str, str]]:
+    """Build the entries of some tokens of one log; returns (token, error or '') per token."""
+    if _WORKER_LOADER.get("log") != log_name:
+        _WORKER_LOADER.clear()
+        _WORKER_LOADER.update(log=log_name, loader=spec.open(log_names=[log_name]))
+    loader = _WORKER_LOADER["loader"]
+    cache = MetricCache(cache_root)
+    results = []
+    for token in tokens:
+        try:
+            world = build_world(loader.get_scene_from_token(token), metric=metric)
+            save_world(cache.path_for(log_name, token), world, log_name, metric)
+            results.append((token, ""))
+        except Exception as exc:  # one bad scene must not stop the build; the reason is kept for the evaluator
+            results.append((token, f"{type(exc).__name__}: {exc}".replace("\n", " ")))
+    return results
+
+
+def build_metric_cache(spec: LoaderSpec, cache: MetricCache, tokens: list[str] | None = None, workers: int = 1,
+                       force: bool = False, progress: bool = True, chunk_size: int = 8,
+                       loader: SceneLoader | None = None) -> BuildReport:
+    """Build the entries of `tokens` (default: the split's) that are absent or stale; `force` rebuilds all.
+
+    The entries are for `cache.metric` (v1.1 when unset). `loader`: the split's loader if already open.
+    """
+    from tqdm import tqdm
+
+    start_time = time.perf_counter()
+    loader = spec.open() if loader is None else loader
+    per_log = loader.get_tokens_list_per_log()
+    wanted = set(loader.tokens if tokens is None else tokens)
+    cache.refresh()
+    report = BuildReport()
+    chunks = []
+    for log_name, log_tokens in per_log.items():
+        todo = [t for t in log_tokens if t in wanted and (force or not cache.is_current(t))]
+        report.reused += sum(1 for t in log_tokens if t in wanted) - len(todo)
+        chunks.extend((log_name, todo[i: i + chunk_size]) for i in range(0, len(todo), chunk_size))
+    total = sum(len(c) for _, c in chunks)
+    bar = tqdm(total=total, desc="metric cache", unit="scene", disable=not progress or total == 0)
+    metric = cache.metric or "v1.1"
+    args = [(spec, str(cache.root), metric, log, chunk) for log, chunk in chunks]
+    try:
+        if workers > 1 and len(args) > 1:
+            with ProcessPoolExecutor(workers, mp_context=process_pool_context()) as pool:
+                futures = [pool.submit(_build_chunk, *a) for a in args]
+                for future in as_completed(futures):
+                    _record(report, future.result(), bar)
+        else:
+            for a in args:
+                _record(report, _build_chunk(*a), bar)
+    finally:
+        bar.close()
+        _WORKER_LOADER.clear()
+    cache.record_build_failures(report.failed, wanted)
+    report.seconds = time.perf_counter() - start_time
+    cache.refresh()
+    cache.write_info({"metric": metric, "data_path": str(spec.data_path), "maps_root": str(spec.maps_root),
+                      "entries": len(cache.tokens),
+                      "last_build": {"built": report.built, "reused": report.reused,
+                                     "failed": len(report.failed), "seconds": round(report.seconds, 2)}})
+    return report
+
+
+def _record(report: BuildReport, results: list[tuple[str, str]], bar) -> None:
+    for token, error in results:
+        if error:
+            report.failed[token] = error
+        else:
+            report.built += 1
+    bar.update(len(results))

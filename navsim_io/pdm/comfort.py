@@ -1,0 +1,99 @@
+"""nuPlan/NAVSIM comfort checks on simulated states (pdm_score.md §4.7 and §6.4 HC).
+
+Six Savitzky-Golay filtered signals must stay strictly inside nuPlan's bounds at every sample. The two NAVSIM
+versions differ only in window lengths (v1.1 passes the horizon length at four call sites, v2 keeps the defaults
+8 / 15) and in v2 shifting the longitudinal/lateral acceleration to the box centre. The yaw filters always use the
+default window 5 (the argument is never forwarded), the acceleration pre-smoothing of the jerks always window 8.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from scipy.signal import savgol_filter
+
+from navsim_io.pdm import ego
+from navsim_io.pdm.world import STATE_AX, STATE_AY, STATE_HEADING, STATE_YAW_ACC, STATE_YAW_RATE
+
+MAX_ABS_MAG_JERK = 8.37
+MAX_ABS_LAT_ACCEL = 4.89
+MAX_LON_ACCEL = 2.40
+MIN_LON_ACCEL = -4.05
+MAX_ABS_YAW_ACCEL = 1.93
+MAX_ABS_LON_JERK = 4.13
+MAX_ABS_YAW_RATE = 0.95
+DECIMALS = 8
+
+
+@lru_cache(maxsize=64)
+def _savgol_operator(n: int, window: int, polyorder: int, deriv: int, delta: float) -> np.ndarray:
+    """(n, n) matrix M with savgol_filter(y) == M @ y for every y of length n (mode 'interp' is linear in y).
+
+    Applying SciPy's filter to the identity once and then multiplying is the same linear map, evaluated for
+    all proposals in one matmul instead of SciPy's per-row edge polynomial fits.
+    """
+    eye = np.eye(n)
+    return savgol_filter(eye, window_length=window, polyorder=polyorder, deriv=deriv, delta=delta, axis=0)
+
+
+def _filter(values: np.ndarray, window: int, polyorder: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
+    n = values.shape[-1]
+    operator = _savgol_operator(n, min(window, n), polyorder, deriv, float(delta))
+    return values @ operator.T
+
+
+def _smooth(values: np.ndarray, window: int, polyorder: int = 2) -> np.ndarray:
+    return np.round(_filter(values, window, polyorder), DECIMALS)
+
+
+def _derivative(values: np.ndarray, delta: float, window: int, polyorder: int = 2, deriv: int = 1) -> np.ndarray:
+    return _filter(values, window, polyorder, deriv, delta)
+
+
+def phase_unwrap(headings: np.ndarray) -> np.ndarray:
+    """nuPlan's unwrap: subtract 2*pi times the cumulative round(diff / 2*pi)."""
+    two_pi = 2.0 * np.pi
+    adjustments = np.zeros_like(headings)
+    adjustments[..., 1:] = np.cumsum(np.round(np.diff(headings, axis=-1) / two_pi), axis=-1)
+    return headings - two_pi * adjustments
+
+
+def _inside(values: np.ndarray, low: float, high: float) -> np.ndarray:
+    return np.all((values > low) & (values < high), axis=-1)
+
+
+def comfort_checks(states: np.ndarray, version: str = "v1.1", step_s: float = 0.1) -> np.ndarray:
+    """(B, T, 11) states at step_s -> (B, 6) bool: lon acc, lat acc, jerk magnitude, lon jerk, yaw acc, yaw rate."""
+    n_time = states.shape[1]
+    delta = float(np.diff(np.arange(n_time, dtype=np.float64) * step_s).mean())
+    acc_x, acc_y = states[..., STATE_AX], states[..., STATE_AY]
+    if version == "v1.1":
+        lon_lat_window, jerk_window = n_time, n_time
+        lon, lat = acc_x, acc_y
+    else:
+        lon_lat_window, jerk_window = 8, 15
+        # nuPlan's get_acceleration_shifted as coded: displacement * (yaw_rate**2 + yaw_acc), added to x only.
+        d = ego.REAR_AXLE_TO_CENTER
+        lon = acc_x + d * states[..., STATE_YAW_RATE] ** 2 + d * states[..., STATE_YAW_ACC]
+        lat = acc_y
+    magnitude = np.hypot(acc_x, acc_y)
+    heading = phase_unwrap(states[..., STATE_HEADING])
+
+    out = np.empty((states.shape[0], 6), dtype=bool)
+    out[:, 0] = _inside(_smooth(lon, lon_lat_window), MIN_LON_ACCEL, MAX_LON_ACCEL)
+    out[:, 1] = _inside(_smooth(lat, lon_lat_window), -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL)
+    jerk = np.round(_derivative(_smooth(magnitude, 8), delta, jerk_window), DECIMALS)
+    out[:, 2] = _inside(jerk, -MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK)
+    lon_jerk = np.round(_derivative(_smooth(lon, 8), delta, jerk_window), DECIMALS)
+    out[:, 3] = _inside(lon_jerk, -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK)
+    yaw_acc = np.round(_derivative(heading, delta, 5, polyorder=3, deriv=2), DECIMALS)
+    out[:, 4] = _inside(yaw_acc, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL)
+    yaw_rate = np.round(_derivative(heading, delta, 5), DECIMALS)
+    out[:, 5] = _inside(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE)
+    return out
+
+
+def is_comfortable(states: np.ndarray, version: str = "v1.1") -> np.ndarray:
+    """(B,) float 1/0: all six checks pass."""
+    return comfort_checks(states, version).all(axis=-1).astype(np.float64)

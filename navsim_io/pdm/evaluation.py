@@ -1,0 +1,528 @@
+"""Score an agent over a split: per-token rows in NAVSIM's CSV format, failures reported, resumable, shardable.
+
+What users trust a benchmark run for (user_pain.md §3, §5, §10): every token either gets a score or a recorded
+reason why not (a bad trajectory, a token missing from the cache, a corrupt cache file, an agent exception), and a
+failed token is NaN and left out of the average exactly as NAVSIM's `run_pdm_score.py` does (`mean(skipna=True)`,
+`valid = all(valid)`), never a silent 0. Rows are appended to a working CSV as they are scored, so a killed run
+resumes where it stopped; `shard=(i, n)` evaluates every n-th token and `merge_shards` joins the shard outputs into
+the same CSV an unsharded run writes. Every output carries a stamp (metric version, git commit, package versions,
+resolved config) next to it.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import multiprocessing
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from navsim_io.pdm.metric_cache import MetricCache, cache_version
+from navsim_io.pdm.scorer import score_proposals
+
+METRIC_COLUMNS = {
+    "v1.1": ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
+             "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score"),
+    "v2": ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
+           "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping",
+           "history_comfort", "two_frame_extended_comfort", "score"),
+}
+AVERAGE_TOKEN = {"v1.1": "average", "v2": "average_all_frames"}  # NAVSIM's summary row names
+SHORT_NAMES = {"no_at_fault_collisions": "NC", "drivable_area_compliance": "DAC", "ego_progress": "EP",
+               "time_to_collision_within_bound": "TTC", "comfort": "C", "driving_direction_compliance": "DDC",
+               "traffic_light_compliance": "TLC", "lane_keeping": "LK", "history_comfort": "HC",
+               "two_frame_extended_comfort": "EC", "score": "score"}
+STAMP_PACKAGES = ("demo-e2e", "numpy", "scipy", "shapely")
+
+
+class EvaluationError(RuntimeError):
+    """A run that cannot proceed as asked (e.g. resuming into an output dir of a different run)."""
+
+
+class TrajectoryError(ValueError):
+    """An agent output that cannot be scored; the message says what is wrong with it."""
+
+
+def metric_columns(metric: str) -> tuple[str, ...]:
+    if metric not in METRIC_COLUMNS:
+        raise ValueError(f"unknown metric '{metric}' (choose from {', '.join(METRIC_COLUMNS)})")
+    return METRIC_COLUMNS[metric]
+
+
+# ------------------------------------------------------------------------------------------------ one token
+
+
+def check_trajectory(trajectory: Any) -> np.ndarray:
+    """The agent's poses as float64 (N, 3) if they are scoreable, else `TrajectoryError` saying why."""
+    poses = getattr(trajectory, "poses", None)
+    if poses is None:
+        raise TrajectoryError(f"agent returned a {type(trajectory).__name__}, not a Trajectory")
+    poses = np.asarray(poses, dtype=np.float64)
+    sampling = trajectory.trajectory_sampling
+    if poses.ndim != 2 or poses.shape[1] != 3:
+        raise TrajectoryError(f"poses have shape {poses.shape}, expected (N, 3)")
+    if poses.shape[0] != sampling.num_poses:
+        raise TrajectoryError(f"{poses.shape[0]} poses but the trajectory sampling says {sampling.num_poses}")
+    bad = ~np.isfinite(poses)
+    if bad.any():
+        rows = sorted(set(np.nonzero(bad)[0].tolist()))
+        raise TrajectoryError(f"poses contain NaN/inf at pose indices {rows}")
+    return poses
+
+
+def failed_row(token: str, metric: str, reason: str) -> dict:
+    return {"token": token, "valid": False, **{c: math.nan for c in metric_columns(metric)}, "error": reason}
+
+
+def score_trajectory(world, trajectory, metric: str) -> dict:
+    """One valid row: the agent's trajectory scored against its world (PDM-Closed scored jointly by the scorer)."""
+    poses = check_trajectory(trajectory)
+    result = score_proposals(world, poses[None], metric=metric,
+                             interval_s=float(trajectory.trajectory_sampling.interval_length))[0]
+    row = {"token": world.token, "valid": True, "error": ""}
+    for column in metric_columns(metric):
+        value = result.get(column, math.nan)
+        row[column] = math.nan if value is None else float(value)
+    return row
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}".replace("\n", " ")
+
+
+# ------------------------------------------------------------------------------------------------ CSV files
+
+
+def _format(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, float):
+        return "" if math.isnan(value) else repr(value)
+    return str(value)
+
+
+def _parse_row(raw: dict, metric: str) -> dict:
+    row = {"token": raw["token"], "valid": raw["valid"] == "True", "error": raw.get("error", "")}
+    for column in metric_columns(metric):
+        text = raw.get(column, "")
+        row[column] = float(text) if text not in ("", None) else math.nan
+    return row
+
+
+class RowLog:
+    """The working CSV of a run: one line per finished token, flushed at once, read back to resume."""
+
+    def __init__(self, path: Path, metric: str) -> None:
+        self.path = Path(path)
+        self.metric = metric
+        self.header = ["token", "valid", *metric_columns(metric), "error"]
+
+    def read(self) -> dict[str, dict]:
+        """Finished rows by token; a line cut short by a kill is dropped (and the file rewritten without it)."""
+        if not self.path.is_file():
+            return {}
+        with open(self.path, newline="") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            if header != self.header:
+                raise EvaluationError(f"{self.path}: columns {header} do not match a metric={self.metric} run; "
+                                      f"use another out= directory")
+            complete, rows = True, {}
+            for values in reader:
+                if len(values) != len(self.header):
+                    complete = False
+                    continue
+                row = _parse_row(dict(zip(self.header, values)), self.metric)
+                rows[row["token"]] = row
+        if not complete:
+            self._rewrite(rows.values())
+        return rows
+
+    def _rewrite(self, rows: Iterable[dict]) -> None:
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(self.header)
+            for row in rows:
+                writer.writerow([_format(row[c]) for c in self.header])
+        os.replace(tmp, self.path)
+
+    def reset(self, rows: Iterable[dict]) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._rewrite(rows)
+
+    def append(self, row: dict) -> None:
+        with open(self.path, "a", newline="") as fh:
+            csv.writer(fh).writerow([_format(row[c]) for c in self.header])
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def average_row(rows: Sequence[dict], metric: str) -> dict:
+    """NAVSIM's summary row: column-wise mean skipping NaN (failed tokens), valid = all rows valid."""
+    out = {"token": AVERAGE_TOKEN[metric], "valid": bool(rows) and all(r["valid"] for r in rows)}
+    for column in metric_columns(metric):
+        values = np.array([r[column] for r in rows], dtype=np.float64)
+        finite = values[~np.isnan(values)]
+        out[column] = float(finite.mean()) if finite.size else math.nan
+    return out
+
+
+def write_score_csv(path: Path, rows: Sequence[dict], metric: str) -> dict:
+    """The NAVSIM-format CSV (pandas-style leading index column, `average` row last); returns the average."""
+    rows = sorted(rows, key=lambda r: r["token"])
+    avg = average_row(rows, metric)
+    columns = ["token", "valid", *metric_columns(metric)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["", *columns])
+        for index, row in enumerate([*rows, avg]):
+            writer.writerow([index, *(_format(row[c]) for c in columns)])
+    os.replace(tmp, path)
+    return avg
+
+
+def read_score_csv(path: str | Path, metric: str) -> tuple[list[dict], dict]:
+    """Token rows and the average row of a CSV written by `write_score_csv` (or by NAVSIM)."""
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        parsed = [_parse_row(raw, metric) for raw in reader]
+    if not parsed or parsed[-1]["token"] != AVERAGE_TOKEN[metric]:
+        raise EvaluationError(f"{path}: last row is not '{AVERAGE_TOKEN[metric]}'; not a finished score CSV")
+    return parsed[:-1], parsed[-1]
+
+
+def write_failures(path: Path, rows: Sequence[dict]) -> None:
+    failed = sorted((r for r in rows if not r["valid"]), key=lambda r: r["token"])
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["token", "error"])
+        for row in failed:
+            writer.writerow([row["token"], row["error"]])
+
+
+# ------------------------------------------------------------------------------------------------ stamps
+
+
+def git_commit(repo_dir: str | Path | None = None) -> str:
+    """`<sha>` or `<sha>-dirty`; 'unknown' outside a git checkout."""
+    repo_dir = Path(repo_dir or Path(__file__).resolve().parents[2])
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo_dir, capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=repo_dir,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return f"{sha}-dirty" if dirty else sha
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def package_versions() -> dict:
+    versions = {"python": platform.python_version()}
+    for name in STAMP_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def run_stamp(metric: str, config: dict | None = None, **extra) -> dict:
+    return {"metric": metric, "metric_cache_version": cache_version(), "git_commit": git_commit(),
+            "packages": package_versions(), "config": config or {}, **extra}
+
+
+# ------------------------------------------------------------------------------------------------ the run
+
+
+def shard_tokens(tokens: Sequence[str], shard: tuple[int, int] | None) -> list[str]:
+    """Every n-th token starting at i: shards are disjoint, cover the split and balance across logs."""
+    if shard is None:
+        return list(tokens)
+    index, count = shard
+    if count < 1 or not 0 <= index < count:
+        raise ValueError(f"shard {index}/{count}: need 0 <= i < n")
+    return list(tokens)[index::count]
+
+
+def output_stem(shard: tuple[int, int] | None) -> str:
+    return "pdm_score" if shard is None else f"shard_{shard[0]}_of_{shard[1]}"
+
+
+@dataclass
+class EvaluationResult:
+    rows: list[dict]
+    average: dict
+    csv_path: Path
+    failures_path: Path
+    stamp_path: Path
+    metric: str
+    seconds: float = 0.0
+    resumed: int = 0
+    counts: dict = field(default_factory=dict)
+
+    @property
+    def failed(self) -> list[dict]:
+        return [r for r in self.rows if not r["valid"]]
+
+
+def process_pool_context():
+    """fork while the parent is plain numpy (fast start); spawn once torch is loaded, so that workers never
+    inherit a GPU context, a large model or torch's threads."""
+    return multiprocessing.get_context("spawn" if "torch" in sys.modules else "fork")
+
+
+# Worker side of the process pool: the cache is opened once per worker process.
+_WORKER: dict = {}
+
+
+def _init_worker(cache_root: str, rebuild_hint: str, cache_metric: str | None, metric: str) -> None:
+    _WORKER["cache"] = MetricCache(cache_root, rebuild_hint, cache_metric)
+    _WORKER["metric"] = metric
+
+
+def _score_in_worker(token: str, trajectory) -> dict:
+    return score_token(_WORKER["cache"], token, trajectory, _WORKER["metric"])
+
+
+def score_token(cache: MetricCache, token: str, trajectory, metric: str) -> dict:
+    """Load the token's world and score the trajectory; any failure becomes an invalid row with its reason."""
+    try:
+        world = cache.load(token)
+    except KeyError as exc:
+        return failed_row(token, metric, f"missing from metric cache: {exc.args[0]}")
+    except Exception as exc:  # version mismatch, corrupt file: reported per token, the run goes on
+        return failed_row(token, metric, _describe(exc))
+    try:
+        return score_trajectory(world, trajectory, metric)
+    except TrajectoryError as exc:
+        return failed_row(token, metric, f"invalid trajectory: {exc}")
+    except Exception as exc:
+        return failed_row(token, metric, f"scoring failed: {_describe(exc)}")
+
+
+def run_agent(agent, scene_source, token: str, metric: str):
+    """NAVSIM's call `compute_trajectory(agent_input[, scene])` (privileged agents also get the scene).
+
+    Returns (trajectory, None) or (None, failed row) naming whether the inputs or the agent failed.
+    """
+    privileged = getattr(agent, "requires_scene", False)
+    try:
+        agent_input = scene_source.get_agent_input_from_token(token)
+        scene = scene_source.get_scene_from_token(token) if privileged else None
+    except Exception as exc:
+        return None, failed_row(token, metric, f"could not load the agent input: {_describe(exc)}")
+    try:
+        trajectory = agent.compute_trajectory(agent_input, scene) if privileged else \
+            agent.compute_trajectory(agent_input)
+    except Exception as exc:
+        return None, failed_row(token, metric, f"agent failed: {_describe(exc)}")
+    return trajectory, None
+
+
+def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out_dir: str | Path,
+             metric: str = "v1.1", workers: int = 1, shard: tuple[int, int] | None = None,
+             config: dict | None = None, retry_failed: bool = False, progress: bool = True) -> EvaluationResult:
+    """Evaluate `agent` on `tokens` (or this shard of them) and write the CSV, failures list and stamp.
+
+    Agent inference runs in this process (a learned agent keeps its one GPU); scoring runs in `workers` processes.
+    Tokens already in the working CSV of `out_dir` are not redone (failed ones too, unless `retry_failed`).
+    """
+    metric_columns(metric)
+    if cache.metric not in (None, metric):
+        raise EvaluationError(f"metric cache {cache.root} holds metric={cache.metric} references; "
+                              f"metric={metric} needs its own cache")
+    out_dir = Path(out_dir)
+    stem = output_stem(shard)
+    stamp_path = out_dir / f"{stem}.json"
+    identity = {"agent": agent.name(), "metric": metric, "metric_cache_version": cache_version(),
+                "tokens": _tokens_digest(tokens), "shard": list(shard) if shard else None}
+    if stamp_path.is_file():
+        previous = json.loads(stamp_path.read_text()).get("identity", {})
+        if previous and previous != identity:
+            raise EvaluationError(f"{out_dir} holds a different run ({previous}); this run is {identity}. "
+                                  f"Use another out= directory (or delete that one) instead of mixing results")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stamp = run_stamp(metric, config, identity=identity, started=time.strftime("%Y-%m-%d %H:%M:%S"))
+    stamp_path.write_text(json.dumps(stamp, indent=1, default=str))
+
+    todo_all = shard_tokens(tokens, shard)
+    log = RowLog(out_dir / f"{stem}.rows.csv", metric)
+    wanted = set(todo_all)
+    done = {t: r for t, r in log.read().items() if t in wanted}
+    if retry_failed:
+        done = {t: r for t, r in done.items() if r["valid"]}
+    log.reset(done.values())
+    resumed = len(done)
+    todo = [t for t in todo_all if t not in done]
+    rows = dict(done)
+
+    def record(row: dict) -> None:
+        rows[row["token"]] = row
+        log.append(row)
+
+    bar = _progress_bar(len(todo_all), resumed, f"{agent.name()} {metric}", progress)
+    start = time.perf_counter()
+    agent.initialize()
+    pool = ProcessPoolExecutor(workers, mp_context=process_pool_context(), initializer=_init_worker,
+                               initargs=(str(cache.root), cache.rebuild_hint, cache.metric, metric)) \
+        if workers > 1 else None
+    pending: dict[Future, str] = {}
+    try:
+        for token in todo:
+            trajectory, failure = run_agent(agent, scene_source, token, metric)
+            if failure is not None:
+                record(failure)
+                bar.update(1)
+                continue
+            if pool is None:
+                record(score_token(cache, token, trajectory, metric))
+                bar.update(1)
+                continue
+            pending[pool.submit(_score_in_worker, token, trajectory)] = token
+            while len(pending) >= 2 * workers:
+                _drain(pending, record, bar, metric)
+        while pending:
+            _drain(pending, record, bar, metric)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        bar.close()
+    seconds = time.perf_counter() - start
+
+    final_rows = [rows[t] for t in todo_all]
+    csv_path = out_dir / f"{stem}.csv"
+    failures_path = out_dir / f"{stem}.failures.csv"
+    avg = write_score_csv(csv_path, final_rows, metric)
+    write_failures(failures_path, final_rows)
+    counts = {"tokens": len(final_rows), "valid": sum(r["valid"] for r in final_rows),
+              "failed": sum(not r["valid"] for r in final_rows), "resumed": resumed}
+    stamp.update(finished=time.strftime("%Y-%m-%d %H:%M:%S"), seconds=round(seconds, 3), counts=counts,
+                 average={c: avg[c] for c in metric_columns(metric)})
+    stamp_path.write_text(json.dumps(stamp, indent=1, default=str))
+    return EvaluationResult(final_rows, avg, csv_path, failures_path, stamp_path, metric, seconds, resumed, counts)
+
+
+def _tokens_digest(tokens: Sequence[str]) -> str:
+    """Identifies the token list of a run, so a resume or merge never mixes two splits."""
+    return hashlib.sha1("\n".join(tokens).encode()).hexdigest()[:16]
+
+
+def _drain(pending: dict, record, bar, metric: str) -> None:
+    """Wait for at least one scoring job and record what finished."""
+    finished, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+    for future in finished:
+        token = pending.pop(future)
+        try:
+            row = future.result()
+        except Exception as exc:  # a worker that died (e.g. out of memory) fails only its token
+            row = failed_row(token, metric, f"scoring worker failed: {_describe(exc)}")
+        record(row)
+        bar.update(1)
+
+
+def _progress_bar(total: int, initial: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="token", disable=not enabled, dynamic_ncols=True)
+
+
+# ------------------------------------------------------------------------------------------------ shards
+
+
+def merge_shards(out_dir: str | Path, metric: str | None = None) -> EvaluationResult:
+    """Join `shard_<i>_of_<n>.csv` files into `pdm_score.csv`; refuses missing, overlapping or mixed shards."""
+    out_dir = Path(out_dir)
+    stamps = sorted(out_dir.glob("shard_*_of_*.json"))
+    if not stamps:
+        raise EvaluationError(f"no shard outputs (shard_<i>_of_<n>.json) in {out_dir}")
+    identities, commits = [], set()
+    for path in stamps:
+        stamp = json.loads(path.read_text())
+        if "finished" not in stamp:
+            raise EvaluationError(f"{path}: shard did not finish; rerun it (it resumes) before merging")
+        identities.append(stamp["identity"])
+        commits.add(stamp.get("git_commit", "unknown"))
+    counts = {tuple(i["shard"])[1] for i in identities}
+    if len(counts) != 1:
+        raise EvaluationError(f"{out_dir}: shards of different splittings {sorted(counts)}")
+    count = counts.pop()
+    present = sorted(i["shard"][0] for i in identities)
+    if present != list(range(count)):
+        missing = sorted(set(range(count)) - set(present))
+        raise EvaluationError(f"{out_dir}: shard(s) {missing} of {count} missing; run them before merging")
+    keys = {(i["agent"], i["metric"], i["metric_cache_version"], i["tokens"]) for i in identities}
+    if len(keys) != 1:
+        raise EvaluationError(f"{out_dir}: shards come from different runs {sorted(keys)}")
+    agent_name, shard_metric, cache_version_used, tokens_digest = keys.pop()
+    if metric is not None and metric != shard_metric:
+        raise EvaluationError(f"{out_dir}: shards were scored with metric={shard_metric}, not {metric}")
+    rows: dict[str, dict] = {}
+    for index in range(count):
+        stem = output_stem((index, count))
+        shard_rows, _ = read_score_csv(out_dir / f"{stem}.csv", shard_metric)
+        errors = {}
+        failures = out_dir / f"{stem}.failures.csv"
+        if failures.is_file():
+            with open(failures, newline="") as fh:
+                errors = {r["token"]: r["error"] for r in csv.DictReader(fh)}
+        for row in shard_rows:
+            if row["token"] in rows:
+                raise EvaluationError(f"token {row['token']} appears in more than one shard")
+            row["error"] = errors.get(row["token"], "")
+            rows[row["token"]] = row
+    merged = list(rows.values())
+    csv_path = out_dir / "pdm_score.csv"
+    failures_path = out_dir / "pdm_score.failures.csv"
+    stamp_path = out_dir / "pdm_score.json"
+    avg = write_score_csv(csv_path, merged, shard_metric)
+    write_failures(failures_path, merged)
+    counts = {"tokens": len(merged), "valid": sum(r["valid"] for r in merged),
+              "failed": sum(not r["valid"] for r in merged), "shards": count}
+    stamp = run_stamp(shard_metric, {}, identity={"agent": agent_name, "metric": shard_metric,
+                                                  "metric_cache_version": cache_version_used,
+                                                  "tokens": tokens_digest, "shard": None},
+                      merged_from=[p.name for p in stamps], shard_git_commits=sorted(commits), counts=counts,
+                      average={c: avg[c] for c in metric_columns(shard_metric)},
+                      finished=time.strftime("%Y-%m-%d %H:%M:%S"))
+    stamp_path.write_text(json.dumps(stamp, indent=1, default=str))
+    return EvaluationResult(sorted(merged, key=lambda r: r["token"]), avg, csv_path, failures_path, stamp_path,
+                            shard_metric, counts=counts)
+
+
+# ------------------------------------------------------------------------------------------------ summary
+
+
+def summary_table(results: dict[str, EvaluationResult]) -> str:
+    """NAVSIM Table-1 style text: one line per agent, sub-scores and score x100, valid/failed counts."""
+    if not results:
+        return ""
+    metric = next(iter(results.values())).metric
+    columns = [c for c in metric_columns(metric) if c != "score"] + ["score"]
+    head = f"{'agent':<20}" + "".join(f"{SHORT_NAMES[c]:>8}" for c in columns) + f"{'valid':>8}{'failed':>8}"
+    lines = [f"metric={metric}", head, "-" * len(head)]
+    for name, result in results.items():
+        cells = "".join(f"{'nan' if math.isnan(result.average[c]) else f'{100 * result.average[c]:.1f}':>8}"
+                        for c in columns)
+        valid = sum(r["valid"] for r in result.rows)
+        lines.append(f"{name:<20}{cells}{valid:>8}{len(result.rows) - valid:>8}")
+    for name, result in results.items():
+        for row in result.failed[:5]:
+            lines.append(f"  failed [{name}] {row['token']}: {row['error']}")
+        if len(result.failed) > 5:
+            lines.append(f"  ... {len(result.failed) - 5} more failures in {result.failures_path}")
+    return "\n".join(lines)

@@ -1,0 +1,32 @@
+"""PDM-Closed's batched IDM longitudinal policy (pdm_score.md §2.3 step 6), NAVSIM's constants and quirks.
+
+The acceleration exponent is 10 (not the textbook 4) and the step is explicit Euler without clamping the speed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SPEED_LIMIT_FRACTIONS = np.array([0.2, 0.4, 0.6, 0.8, 1.0])
+FALLBACK_TARGET_VELOCITY = 15.0
+MIN_GAP_TO_LEAD_AGENT = 1.0
+HEADWAY_TIME = 1.5
+ACCEL_MAX = 1.5
+DECEL_MAX = 3.0
+ACCELERATION_EXPONENT = 10
+
+
+def target_velocities(speed_limit_mps: float | None) -> np.ndarray:
+    """One target speed per policy: fraction x speed limit, or x 15 m/s when the limit is unknown."""
+    base = FALLBACK_TARGET_VELOCITY if speed_limit_mps is None else speed_limit_mps
+    return SPEED_LIMIT_FRACTIONS * base
+
+
+def idm_step(progress, velocity, lead_progress, lead_velocity, lead_rear_length, target_velocity, dt: float):
+    """One Euler step of IDM for arrays of proposals -> (next progress, next velocity)."""
+    s_star = (MIN_GAP_TO_LEAD_AGENT + velocity * HEADWAY_TIME
+              + velocity * (velocity - lead_velocity) / (2.0 * np.sqrt(ACCEL_MAX * DECEL_MAX)))
+    gap = np.maximum(lead_progress - progress - lead_rear_length, MIN_GAP_TO_LEAD_AGENT)
+    accel = ACCEL_MAX * (1.0 - (velocity / target_velocity) ** ACCELERATION_EXPONENT - (s_star / gap) ** 2)
+    accel = np.clip(accel, -DECEL_MAX, ACCEL_MAX)
+    return progress + dt * velocity, velocity + dt * accel

@@ -1,0 +1,350 @@
+"""On-disk metric cache: one safe `.npz` file per token holding a `PDMWorld`.
+
+NAVSIM stores LZMA pickles of nuPlan objects, which execute code on load, break across package versions and cannot
+be inspected. Here every array of the world goes into an `.npz` (read with `allow_pickle=False`) and the rest of the
+structure (scalars, strings, lists, nested dataclasses) into one JSON string stored alongside, so a file can never
+run code and a stale or damaged file fails with a message that names it.
+
+A file holds two npz members: the JSON header and one byte blob with every array. Layout:
+`<root>/<log_name>/<token>.npz` plus `<root>/cache_info.json` (version, split, build config). The version
+stamp combines a format number with a fingerprint of the `PDMWorld` schema, so any change to the world's fields
+invalidates old caches automatically instead of mis-loading them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import hashlib
+import importlib
+import json
+import os
+import typing
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import shapely
+from shapely.geometry.base import BaseGeometry
+
+from navsim_io.pdm.world import PDMWorld
+
+CACHE_FORMAT = 2  # bump when the file layout or what the cache builder puts into a world changes
+META_KEY = "__meta__"
+BLOB_KEY = "__blob__"
+INFO_FILE = "cache_info.json"
+FAILURES_FILE = "build_failures.json"
+# Only dataclasses/enums from these packages may be rebuilt from a cache file (no arbitrary imports).
+_ALLOWED_MODULE_PREFIX = "navsim_io."
+
+
+class MetricCacheError(RuntimeError):
+    """A metric-cache file that cannot be used; the message names the file and token."""
+
+
+class MetricCacheVersionError(MetricCacheError):
+    """A cache written by a different version of the code: it must be rebuilt, never silently reused."""
+
+
+def _content_fields(cls: type) -> list[dataclasses.Field]:
+    """The fields that make up a dataclass's content: constructor fields that take part in equality.
+
+    Fields declared with `compare=False` (e.g. PDMWorld.cache: shapely trees and 10 Hz observations derived by
+    the scorer) are derived state, rebuilt on demand, and are neither stored nor part of the schema.
+    """
+    return [f for f in dataclasses.fields(cls) if f.init and f.compare]
+
+
+def _schema_fingerprint(cls: type, seen: set | None = None) -> str:
+    """Field names and annotations (as written in the source, so stable across Python versions) of `cls` and of
+    the dataclasses it nests."""
+    seen = set() if seen is None else seen
+    if cls in seen:
+        return cls.__qualname__
+    seen.add(cls)
+    parts = []
+    hints = typing.get_type_hints(cls)
+    for f in _content_fields(cls):
+        parts.append(f"{f.name}:{f.type if isinstance(f.type, str) else getattr(f.type, '__qualname__', f.type)}")
+        for arg in _dataclasses_in_hint(hints.get(f.name)):
+            parts.append(_schema_fingerprint(arg, seen))
+    return f"{cls.__qualname__}({','.join(parts)})"
+
+
+def _dataclasses_in_hint(hint) -> list[type]:
+    found = []
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        found.append(hint)
+    for arg in typing.get_args(hint):
+        found.extend(_dataclasses_in_hint(arg))
+    return found
+
+
+@functools.cache
+def _schema_digest() -> str:
+    return hashlib.sha1(_schema_fingerprint(PDMWorld).encode()).hexdigest()[:12]
+
+
+def cache_version() -> str:
+    """`<format>-<schema hash>`: changes whenever the file layout or the PDMWorld fields change."""
+    return f"{CACHE_FORMAT}-{_schema_digest()}"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Encoding: a JSON tree whose array / geometry leaves point into the npz.
+
+
+class _Encoder:
+    """Collects every array into one byte blob (8-byte aligned); the tree keeps [offset, dtype, shape].
+
+    One npz member for all arrays instead of one per array: reading a member costs a zip lookup and a header
+    parse, which dominated load time for worlds with dozens of small arrays.
+    """
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+        self.size = 0
+
+    def _store(self, array: np.ndarray) -> list:
+        array = np.ascontiguousarray(array)
+        entry = [self.size, array.dtype.str, list(array.shape)]
+        data = array.tobytes()
+        padding = -len(data) % 8
+        self.chunks.append(data + b"\0" * padding)
+        self.size += len(data) + padding
+        return entry
+
+    def blob(self) -> np.ndarray:
+        return np.frombuffer(b"".join(self.chunks), dtype=np.uint8)
+
+    def encode(self, value: Any) -> Any:
+        if value is None or isinstance(value, (bool, str)):
+            return value
+        if isinstance(value, enum.Enum):
+            cls = type(value)
+            return {"__enum__": f"{cls.__module__}:{cls.__qualname__}", "value": value.value}
+        if isinstance(value, (int, np.integer)):
+            return int(value)
+        if isinstance(value, (float, np.floating)):
+            return float(value)
+        if isinstance(value, np.ndarray):
+            if value.dtype == object:
+                raise TypeError("object arrays cannot be stored in the metric cache")
+            return {"__array__": self._store(value)}
+        if isinstance(value, BaseGeometry):
+            return {"__wkb__": self._store(np.frombuffer(shapely.to_wkb(value), dtype=np.uint8))}
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            cls = type(value)
+            fields = {f.name: self.encode(getattr(value, f.name)) for f in _content_fields(cls)}
+            return {"__dataclass__": f"{cls.__module__}:{cls.__qualname__}", "fields": fields}
+        if isinstance(value, tuple):
+            return {"__tuple__": [self.encode(v) for v in value]}
+        if isinstance(value, list):
+            return [self.encode(v) for v in value]
+        if isinstance(value, dict):
+            if all(isinstance(k, str) for k in value):
+                if any(k.startswith("__") for k in value):
+                    return {"__items__": [[k, self.encode(v)] for k, v in value.items()]}
+                return {k: self.encode(v) for k, v in value.items()}
+            return {"__items__": [[self.encode(k), self.encode(v)] for k, v in value.items()]}
+        if isinstance(value, (set, frozenset)):
+            return {"__set__": sorted((self.encode(v) for v in value), key=repr)}
+        raise TypeError(f"cannot store a {type(value).__name__} in the metric cache")
+
+
+def _allowed_class(path: str) -> type:
+    module_name, _, qualname = path.partition(":")
+    if not module_name.startswith(_ALLOWED_MODULE_PREFIX):
+        raise ValueError(f"class '{path}' is outside navsim_io and may not be loaded from a cache")
+    obj: Any = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    if not isinstance(obj, type) or not (dataclasses.is_dataclass(obj) or issubclass(obj, enum.Enum)):
+        raise ValueError(f"'{path}' is not a dataclass or enum")
+    return obj
+
+
+def _decode(node: Any, blob: np.ndarray) -> Any:
+    if isinstance(node, list):
+        return [_decode(v, blob) for v in node]
+    if not isinstance(node, dict):
+        return node
+    if "__array__" in node:
+        return _array(blob, node["__array__"])
+    if "__wkb__" in node:
+        return shapely.from_wkb(_array(blob, node["__wkb__"]).tobytes())
+    if "__dataclass__" in node:
+        cls = _allowed_class(node["__dataclass__"])
+        return cls(**{k: _decode(v, blob) for k, v in node["fields"].items()})
+    if "__enum__" in node:
+        return _allowed_class(node["__enum__"])(node["value"])
+    if "__tuple__" in node:
+        return tuple(_decode(v, blob) for v in node["__tuple__"])
+    if "__set__" in node:
+        return set(_decode(v, blob) for v in node["__set__"])
+    if "__items__" in node:
+        return {_hashable(_decode(k, blob)): _decode(v, blob) for k, v in node["__items__"]}
+    return {k: _decode(v, blob) for k, v in node.items()}
+
+
+def _array(blob: np.ndarray, entry: list) -> np.ndarray:
+    offset, dtype, shape = entry
+    dtype = np.dtype(dtype)
+    count = int(np.prod(shape, dtype=np.int64))
+    if dtype.hasobject or offset < 0 or offset + count * dtype.itemsize > blob.size:
+        raise ValueError(f"array entry {entry} does not fit the data blob of {blob.size} bytes")
+    return np.frombuffer(blob, dtype=dtype, count=count, offset=offset).reshape(shape).copy()
+
+
+def _hashable(key: Any) -> Any:
+    return tuple(key) if isinstance(key, list) else key
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Files
+
+
+def save_world(path: str | Path, world: PDMWorld, log_name: str = "", metric: str = "v1.1") -> Path:
+    """Write one world atomically (temp file + rename), so an interrupted build never leaves a half file.
+
+    `metric` records which PDM-Closed the reference came from: NAVSIM's v1.1 and v2 caches differ (the planner
+    selects its proposal with that version's scorer), so a cache serves one metric.
+    """
+    path = Path(path)
+    encoder = _Encoder()
+    tree = encoder.encode(world)
+    meta = {"version": cache_version(), "metric": metric, "token": world.token, "log_name": log_name,
+            "world": tree}
+    arrays = {META_KEY: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), BLOB_KEY: encoder.blob()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _read(path: Path, with_blob: bool) -> tuple[dict, np.ndarray | None]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(data[META_KEY].tobytes().decode())
+            return meta, (data[BLOB_KEY] if with_blob else None)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # zip, json and key errors all mean the same thing to the user
+        raise MetricCacheError(f"metric cache file {path} is corrupt or unreadable ({type(exc).__name__}: {exc}); "
+                               f"delete it and rebuild the cache") from exc
+
+
+def read_meta(path: str | Path) -> dict:
+    """The JSON header of a cache file (version, metric, token, log name, world tree); raises on damage."""
+    return _read(Path(path), with_blob=False)[0]
+
+
+def load_world(path: str | Path, rebuild_hint: str = "", metric: str | None = None) -> PDMWorld:
+    """Read one world; a version (or metric) mismatch raises `MetricCacheVersionError` with the fix."""
+    path = Path(path)
+    meta, blob = _read(path, with_blob=True)
+    expected = cache_version()
+    hint = rebuild_hint or "rebuild the metric cache with force_cache=true"
+    if meta.get("version") != expected:
+        raise MetricCacheVersionError(
+            f"metric cache file {path} (token {meta.get('token')}) has version {meta.get('version')}, but this code "
+            f"reads version {expected}. Rebuild the cache: {hint}")
+    if metric is not None and meta.get("metric") != metric:
+        raise MetricCacheVersionError(
+            f"metric cache file {path} (token {meta.get('token')}) was built for metric={meta.get('metric')}, not "
+            f"metric={metric} (PDM-Closed's reference differs between versions). Use that metric's cache: {hint}")
+    try:
+        world = _decode(meta["world"], blob)
+    except Exception as exc:
+        raise MetricCacheError(f"metric cache file {path} (token {meta.get('token')}) is corrupt: "
+                               f"{type(exc).__name__}: {exc}; delete it and rebuild the cache") from exc
+    if not isinstance(world, PDMWorld):
+        raise MetricCacheError(f"metric cache file {path} does not hold a PDMWorld")
+    return world
+
+
+class MetricCache:
+    """A cache directory: token -> file lookup, version checks and the cache's own info stamp."""
+
+    def __init__(self, root: str | Path, rebuild_hint: str = "", metric: str | None = None) -> None:
+        self.root = Path(root)
+        self.rebuild_hint = rebuild_hint
+        self.metric = metric  # None: accept entries of any metric
+        self._paths: dict[str, Path] | None = None
+
+    def path_for(self, log_name: str, token: str) -> Path:
+        return self.root / log_name / f"{token}.npz"
+
+    @property
+    def paths(self) -> dict[str, Path]:
+        """token -> file for every entry on disk (scanned once; call `refresh()` after writing)."""
+        if self._paths is None:
+            self._paths = {p.stem: p for p in sorted(self.root.glob("*/*.npz"))} if self.root.is_dir() else {}
+        return self._paths
+
+    def refresh(self) -> None:
+        self._paths = None
+
+    @property
+    def tokens(self) -> list[str]:
+        return list(self.paths)
+
+    def __contains__(self, token: str) -> bool:
+        return token in self.paths
+
+    def load(self, token: str) -> PDMWorld:
+        """The world of `token`; a missing token is a `KeyError` naming the cache directory."""
+        if token not in self.paths:
+            cause = self.build_failures().get(token)
+            if cause:
+                raise KeyError(f"token {token} is not in the metric cache {self.root}: its build failed ({cause})")
+            raise KeyError(f"token {token} is not in the metric cache {self.root}; build it first "
+                           f"({self.rebuild_hint or 'see tools/eval_navsim.py --help'})")
+        return load_world(self.paths[token], self.rebuild_hint, self.metric)
+
+    def is_current(self, token: str) -> bool:
+        """True if the entry exists, is readable and has this code's version and metric (a build may skip it)."""
+        if token not in self.paths:
+            return False
+        try:
+            meta = read_meta(self.paths[token])
+        except MetricCacheError:
+            return False
+        return meta.get("version") == cache_version() and (self.metric is None or meta.get("metric") == self.metric)
+
+    def info(self) -> dict:
+        path = self.root / INFO_FILE
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def build_failures(self) -> dict[str, str]:
+        """token -> why its entry could not be built (so a missing entry is reported with its cause)."""
+        path = self.root / FAILURES_FILE
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def record_build_failures(self, failed: dict[str, str], attempted: Iterable[str]) -> None:
+        """Keep failures of tokens not attempted now, replace those of attempted tokens with this build's."""
+        attempted = set(attempted)
+        merged = {t: e for t, e in self.build_failures().items() if t not in attempted}
+        merged.update(failed)
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = self.root / f".{FAILURES_FILE}.tmp"
+        tmp.write_text(json.dumps(merged, indent=1, sort_keys=True))
+        os.replace(tmp, self.root / FAILURES_FILE)
+
+    def write_info(self, info: dict) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = self.root / f".{INFO_FILE}.tmp"
+        tmp.write_text(json.dumps({"version": cache_version(), **info}, indent=1, default=str))
+        os.replace(tmp, self.root / INFO_FILE)
+
+
+def missing_tokens(cache: MetricCache, tokens: Iterable[str]) -> list[str]:
+    """Tokens that need (re)building: absent, unreadable or of another version."""
+    return [t for t in tokens if not cache.is_current(t)]

@@ -1,0 +1,244 @@
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from navsim_io.pdm import evaluation as ev
+from navsim_io.pdm import metric_cache as mc
+from navsim_io.pdm.metric_cache import MetricCache, save_world
+from navsim_io.scene import AgentInput, EgoStatus, Trajectory, TrajectorySampling
+from tests.eval_world_fixtures import SAMPLING, straight_trajectory, straight_world
+
+V11_HEADER = ["", "token", "valid", "no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
+              "time_to_collision_within_bound", "comfort", "driving_direction_compliance", "score"]
+
+
+class Scenes:
+    """Scene source stand-in: every token has the same agent input (the agents below ignore it)."""
+
+    def get_agent_input_from_token(self, token):
+        status = EgoStatus(np.zeros(3), np.array([5.0, 0.0], np.float32), np.zeros(2, np.float32),
+                           np.array([0, 1, 0, 0]))
+        return AgentInput([status], [None], [None])
+
+    def get_scene_from_token(self, token):
+        raise AssertionError("non-privileged agents never get the scene")
+
+
+class ScriptedAgent:
+    """Returns a prepared output per token (a Trajectory, a bad object, or an exception to raise)."""
+
+    requires_scene = False
+
+    def __init__(self, outputs, interrupt_at=None):
+        self.outputs, self.interrupt_at, self.calls = outputs, interrupt_at, []
+
+    def name(self):
+        return "scripted"
+
+    def initialize(self):
+        pass
+
+    def get_sensor_config(self):
+        return None
+
+    def compute_trajectory(self, agent_input):
+        token = self._next_token
+        self.calls.append(token)
+        if token == self.interrupt_at:
+            raise KeyboardInterrupt
+        out = self.outputs[token]
+        if isinstance(out, BaseException):
+            raise out
+        return out
+
+
+class TokenScenes(Scenes):
+    """Tells the scripted agent which token it is computing (the real agent reads it from its input)."""
+
+    def __init__(self, agent):
+        self.agent = agent
+
+    def get_agent_input_from_token(self, token):
+        self.agent._next_token = token
+        return super().get_agent_input_from_token(token)
+
+
+def _raw_trajectory(poses):
+    traj = object.__new__(Trajectory)  # what a buggy agent could hand back: no constructor checks
+    traj.poses, traj.trajectory_sampling = poses, SAMPLING
+    return traj
+
+
+def _cache_with(tmp_path, tokens):
+    cache = MetricCache(tmp_path / "cache", rebuild_hint="python tools/eval_navsim.py mode=cache force_cache=true")
+    for token in tokens:
+        save_world(cache.path_for("log", token), straight_world(token=token), "log")
+    cache.refresh()
+    return cache
+
+
+def _run(tmp_path, agent, tokens, cache, out="out", **kwargs):
+    return ev.evaluate(agent, tokens, TokenScenes(agent), cache, tmp_path / out, progress=False, **kwargs)
+
+
+def _read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.reader(fh))
+
+
+def test_bad_inputs_are_reported_per_token_and_excluded_from_the_average(tmp_path):
+    nan_poses = straight_trajectory(5.0).poses.copy()
+    nan_poses[2, 0] = np.inf
+    outputs = {
+        "good": straight_trajectory(5.0),  # score 1
+        "offroad": straight_trajectory(5.0, lateral=6.0),  # leaves the road: DAC 0 -> score 0
+        "nan": _raw_trajectory(nan_poses),
+        "shape": _raw_trajectory(np.zeros((8, 2))),
+        "missing": straight_trajectory(5.0),
+        "corrupt": straight_trajectory(5.0),
+        "stale": straight_trajectory(5.0),
+        "crash": RuntimeError("CUDA out of memory"),
+        "none": None,
+    }
+    tokens = list(outputs)
+    cache = _cache_with(tmp_path, [t for t in tokens if t != "missing"])
+    cache.paths["corrupt"].write_bytes(b"garbage")
+    stale = cache.paths["stale"]
+    meta_world = straight_world(token="stale")
+    save_world(stale, meta_world)
+    with np.load(stale) as data:
+        arrays = {k: data[k] for k in data.files}
+    meta = json.loads(arrays[mc.META_KEY].tobytes())
+    meta["version"] = "0-old"
+    arrays[mc.META_KEY] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    np.savez(stale, **arrays)
+
+    result = _run(tmp_path, ScriptedAgent(outputs), tokens, cache)
+    rows = {r["token"]: r for r in result.rows}
+    assert rows["good"]["valid"] and rows["good"]["score"] == pytest.approx(1.0)
+    assert rows["offroad"]["valid"] and rows["offroad"]["drivable_area_compliance"] == 0.0
+    assert rows["offroad"]["score"] == 0.0  # a real 0, from a valid token
+    expected_reasons = {"nan": "NaN/inf at pose indices [2]", "shape": "shape (8, 2)",
+                        "missing": "not in the metric cache", "corrupt": "corrupt",
+                        "stale": "MetricCacheVersionError", "crash": "agent failed: RuntimeError: CUDA out of memory",
+                        "none": "not a Trajectory"}
+    for token, reason in expected_reasons.items():
+        assert not rows[token]["valid"], token
+        assert reason in rows[token]["error"], (token, rows[token]["error"])
+        assert all(math.isnan(rows[token][c]) for c in ev.metric_columns("v1.1")), token
+    assert "mode=cache force_cache=true" in rows["stale"]["error"]
+    # NAVSIM averages with skipna: the 7 failures are excluded, not counted as 0.
+    assert result.average["score"] == pytest.approx(0.5)
+    assert result.average["drivable_area_compliance"] == pytest.approx(0.5)
+    assert result.average["valid"] is False
+    assert result.counts == {"tokens": 9, "valid": 2, "failed": 7, "resumed": 0}
+
+    table = _read_csv(result.csv_path)
+    assert table[0] == V11_HEADER
+    assert [r[1] for r in table[1:]] == sorted(tokens) + ["average"]
+    by_token = {r[1]: r for r in table[1:]}
+    assert by_token["nan"][2] == "False" and by_token["nan"][3:] == [""] * 7  # NaN cells, as pandas writes
+    assert float(by_token["average"][-1]) == pytest.approx(0.5) and by_token["average"][2] == "False"
+    failures = {r[0]: r[1] for r in _read_csv(result.failures_path)[1:]}
+    assert set(failures) == set(expected_reasons)
+    stamp = json.loads(result.stamp_path.read_text())
+    assert stamp["metric"] == "v1.1" and stamp["metric_cache_version"] == mc.cache_version()
+    assert stamp["git_commit"] and "numpy" in stamp["packages"] and stamp["counts"]["failed"] == 7
+    summary = ev.summary_table({"scripted": result})
+    assert "50.0" in summary and "failed [scripted] corrupt" in summary
+
+
+def test_average_row_skips_nan_like_pandas():
+    rows = [{"token": "a", "valid": True, **{c: 1.0 for c in ev.metric_columns("v1.1")}},
+            {"token": "b", "valid": True, **{c: 0.0 for c in ev.metric_columns("v1.1")}},
+            ev.failed_row("c", "v1.1", "boom")]
+    avg = ev.average_row(rows, "v1.1")
+    assert avg["token"] == "average" and avg["valid"] is False and avg["score"] == 0.5
+    assert ev.average_row(rows[:2], "v1.1")["valid"] is True
+    assert math.isnan(ev.average_row(rows[2:], "v1.1")["score"])
+    assert ev.average_row([ev.failed_row("c", "v2", "boom")], "v2")["token"] == "average_all_frames"
+
+
+def _five_tokens(tmp_path):
+    tokens = [f"tok{i}" for i in range(5)]
+    outputs = {t: straight_trajectory(3.0 + i, lateral=0.3 * i) for i, t in enumerate(tokens)}
+    return tokens, outputs, _cache_with(tmp_path, tokens)
+
+
+def test_resume_after_interruption_redoes_only_missing_tokens(tmp_path):
+    tokens, outputs, cache = _five_tokens(tmp_path)
+    reference = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="reference")
+
+    interrupted = ScriptedAgent(outputs, interrupt_at="tok3")
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path, interrupted, tokens, cache, out="run")
+    partial = _read_csv(tmp_path / "run" / "pdm_score.rows.csv")
+    assert [r[0] for r in partial[1:]] == ["tok0", "tok1", "tok2"]
+    assert not (tmp_path / "run" / "pdm_score.csv").exists()
+
+    resumed_agent = ScriptedAgent(outputs)
+    resumed = _run(tmp_path, resumed_agent, tokens, cache, out="run")
+    assert resumed_agent.calls == ["tok3", "tok4"] and resumed.resumed == 3
+    assert (tmp_path / "run" / "pdm_score.csv").read_text() == reference.csv_path.read_text()
+
+
+def test_resume_drops_a_line_cut_short_by_a_kill(tmp_path):
+    tokens, outputs, cache = _five_tokens(tmp_path)
+    reference = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="reference")
+    lines = (tmp_path / "reference" / "pdm_score.rows.csv").read_text().splitlines(keepends=True)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "pdm_score.rows.csv").write_text("".join(lines[:3]) + lines[3][:25])  # 2 rows + a torn line
+    agent = ScriptedAgent(outputs)
+    result = _run(tmp_path, agent, tokens, cache, out="run")
+    assert agent.calls == ["tok2", "tok3", "tok4"] and result.resumed == 2
+    assert result.csv_path.read_text() == reference.csv_path.read_text()
+
+
+def test_retry_failed_and_refusal_to_mix_runs(tmp_path):
+    tokens, outputs, cache = _five_tokens(tmp_path)
+    flaky = dict(outputs, tok1=RuntimeError("transient"))
+    first = _run(tmp_path, ScriptedAgent(flaky), tokens, cache)
+    assert [r["token"] for r in first.failed] == ["tok1"]
+    again = ScriptedAgent(outputs)
+    assert not _run(tmp_path, again, tokens, cache).failed or again.calls == []
+    assert again.calls == []  # failures are final unless asked
+    retry = ScriptedAgent(outputs)
+    assert not _run(tmp_path, retry, tokens, cache, retry_failed=True).failed and retry.calls == ["tok1"]
+    with pytest.raises(ev.EvaluationError, match="different run"):
+        _run(tmp_path, ScriptedAgent(outputs), tokens, cache, metric="v2")
+
+
+def test_shards_merge_to_the_unsharded_csv(tmp_path):
+    tokens, outputs, cache = _five_tokens(tmp_path)
+    outputs["tok2"] = _raw_trajectory(np.full((8, 3), np.nan))
+    whole = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="whole")
+    shards = [_run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="sharded", shard=(i, 3)) for i in range(3)]
+    assert sorted(t for s in shards for t in (r["token"] for r in s.rows)) == tokens
+    with pytest.raises(ev.EvaluationError, match="missing"):
+        (tmp_path / "sharded" / "shard_2_of_3.json").rename(tmp_path / "moved.json")
+        ev.merge_shards(tmp_path / "sharded")
+    (tmp_path / "moved.json").rename(tmp_path / "sharded" / "shard_2_of_3.json")
+    merged = ev.merge_shards(tmp_path / "sharded")
+    assert merged.csv_path.read_text() == whole.csv_path.read_text()
+    assert merged.failures_path.read_text() == whole.failures_path.read_text()
+    assert merged.counts["shards"] == 3 and merged.average == whole.average
+
+
+def test_process_pool_gives_the_same_rows(tmp_path):
+    tokens, outputs, cache = _five_tokens(tmp_path)
+    outputs["tok4"] = _raw_trajectory(np.zeros((3, 3)))
+    serial = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="serial")
+    pooled = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="pooled", workers=2)
+    assert pooled.csv_path.read_text() == serial.csv_path.read_text()
+
+
+def test_other_trajectory_samplings_are_scored(tmp_path):
+    cache = _cache_with(tmp_path, ["t"])
+    dense = Trajectory(np.stack([5.0 * 0.1 * np.arange(1, 41), np.zeros(40), np.zeros(40)], axis=1),
+                       TrajectorySampling(num_poses=40, interval_length=0.1))
+    result = _run(tmp_path, ScriptedAgent({"t": dense}), ["t"], cache)
+    assert result.rows[0]["valid"] and result.rows[0]["score"] == pytest.approx(1.0)

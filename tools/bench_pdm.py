@@ -1,0 +1,174 @@
+"""Benchmark the PDM evaluator: scoring throughput per core, many proposals of one scene, metric-cache build rate.
+
+  python tools/bench_pdm.py                       # v1.1 on tests/data/scenarios + the default dataset
+  python tools/bench_pdm.py metric=v2 repeats=9 proposals=1000
+  python tools/bench_pdm.py build_scenes=0        # skip the metric-cache build measurement
+
+Figures (medians over `repeats`, one process = one core):
+  1. scoring one trajectory from a built cache: per scene, load its .npz entry and score the scenario's candidate
+     with its cached reference (simulation + scoring of agent and reference, as NAVSIM's 2-proposal batch);
+     also the scoring part alone, and PDM-Closed planning where a scenario has no reference.
+  2. `proposals` proposals of one scene in one batched call.
+  3. metric-cache build rate (scene -> PDMWorld incl. PDM-Closed -> file) on `build_scenes` scenes of `split`.
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from navsim_io.config import ConfigError, parse_tool_args
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULTS = {
+    "scenarios": str(REPO / "tests" / "data" / "scenarios"),
+    "metric": "v1.1",
+    "repeats": 5,
+    "proposals": 1000,
+    "build_scenes": 20,
+    "split": "navtest",
+    "data_root": None,
+    "maps_root": None,
+    "splits_dir": None,
+    "seed": 0,
+}
+
+
+def _median_ms(samples: list[float]) -> float:
+    return 1e3 * statistics.median(samples)
+
+
+def bench_scoring(scenario_dir: Path, metric: str, repeats: int) -> dict:
+    """Per-scene medians (ms) of load+score, score only, and PDM-Closed for scenes without a reference."""
+    from navsim_io.pdm.metric_cache import MetricCache, save_world
+    from navsim_io.pdm.scenario import load_scenario
+    from navsim_io.pdm.scorer import score_proposals
+
+    scenarios = [load_scenario(p) for p in sorted(scenario_dir.glob("*.json"))]
+    with_ref = [s for s in scenarios if s.world.reference_poses is not None]
+    without_ref = [s for s in scenarios if s.world.reference_poses is None]
+    out = {"scenes": len(with_ref)}
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = MetricCache(tmp)
+        for s in with_ref:
+            save_world(cache.path_for("bench", s.world.token), s.world, "bench", metric)
+        cache.refresh()
+        for s in with_ref:  # warm-up: imports, scipy/shapely first-call costs
+            score_proposals(cache.load(s.world.token), s.candidate[None], metric, s.candidate_interval_s)
+        total, scoring, loading = [], [], []
+        for _ in range(repeats):
+            for s in with_ref:
+                t0 = time.perf_counter()
+                world = cache.load(s.world.token)
+                t1 = time.perf_counter()
+                score_proposals(world, s.candidate[None], metric, s.candidate_interval_s)
+                t2 = time.perf_counter()
+                loading.append(t1 - t0)
+                scoring.append(t2 - t1)
+                total.append(t2 - t0)
+    out.update(load_and_score_ms=_median_ms(total), score_ms=_median_ms(scoring), load_ms=_median_ms(loading))
+    out["scenes_per_s_per_core"] = 1e3 / out["load_and_score_ms"]
+    planning = []
+    try:
+        from navsim_io.pdm.closed_planner import plan
+    except ImportError as exc:
+        out["pdm_closed"] = f"unavailable ({exc})"
+        return out
+    for _ in range(repeats):
+        for s in without_ref:
+            t0 = time.perf_counter()
+            plan(s.world, metric)
+            planning.append(time.perf_counter() - t0)
+    out["pdm_closed_ms"] = _median_ms(planning) if planning else float("nan")
+    out["pdm_closed_scenes"] = len(without_ref)
+    return out
+
+
+def bench_proposals(scenario_dir: Path, metric: str, repeats: int, count: int, seed: int) -> dict:
+    """Median seconds to score `count` proposals of one scene (candidate + smooth lateral/speed perturbations)."""
+    from navsim_io.pdm.scenario import load_scenario
+    from navsim_io.pdm.scorer import score_proposals
+
+    scenario = next(s for s in (load_scenario(p) for p in sorted(scenario_dir.glob("*.json")))
+                    if s.world.reference_poses is not None)
+    rng = np.random.default_rng(seed)
+    n = len(scenario.candidate)
+    ramp = np.linspace(1.0 / n, 1.0, n)
+    proposals = np.repeat(scenario.candidate[None], count, axis=0)
+    proposals[:, :, 0] *= rng.uniform(0.5, 1.5, (count, 1))
+    proposals[:, :, 1] += rng.uniform(-3.0, 3.0, (count, 1)) * ramp
+    proposals[:, :, 2] += rng.uniform(-0.3, 0.3, (count, 1)) * ramp
+    score_proposals(scenario.world, proposals[:2], metric, scenario.candidate_interval_s)  # warm-up
+    times = []
+    for _ in range(repeats):
+        scenario.world.cache.clear()  # every repeat starts from a freshly loaded world
+        t0 = time.perf_counter()
+        rows = score_proposals(scenario.world, proposals, metric, scenario.candidate_interval_s)
+        times.append(time.perf_counter() - t0)
+    assert len(rows) == count
+    return {"scene": scenario.path.name, "proposals": count, "seconds": statistics.median(times),
+            "ms_per_proposal": 1e3 * statistics.median(times) / count}
+
+
+def bench_build(cfg: dict) -> dict:
+    """Scenes per second of the metric-cache build (one worker) on the first `build_scenes` scenes of the split."""
+    from dataclasses import replace
+
+    from navsim_io.paths import DatasetPaths
+    from navsim_io.pdm.cache_builder import LoaderSpec, build_metric_cache
+    from navsim_io.pdm.metric_cache import MetricCache
+    from navsim_io.splits import read_split
+
+    paths = DatasetPaths.resolve(cfg["split"], data_root=cfg["data_root"], maps_root=cfg["maps_root"],
+                                 splits_dir=cfg["splits_dir"])
+    if paths.uses_default_data:
+        sys.path.insert(0, str(REPO / "tools"))
+        from eval_navsim import ensure_synthetic_dataset
+
+        ensure_synthetic_dataset(paths.data_root)
+    data_split, scene_filter = read_split(paths.splits_dir, cfg["split"])
+    spec = LoaderSpec(paths.data_root / "navsim_logs" / data_split, paths.data_root / "sensor_blobs" / data_split,
+                      replace(scene_filter, max_scenes=int(cfg["build_scenes"])), paths.maps_root)
+    with tempfile.TemporaryDirectory() as tmp:
+        report = build_metric_cache(spec, MetricCache(tmp, metric=cfg["metric"]), workers=1, progress=False)
+    return {"data_root": str(paths.data_root), "built": report.built, "failed": len(report.failed),
+            "seconds": report.seconds, "scenes_per_s": report.built / report.seconds if report.seconds else 0.0,
+            "first_failure": next(iter(report.failed.values()), None)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        cfg = parse_tool_args(argv, DEFAULTS, __doc__)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    scenario_dir, metric, repeats = Path(cfg["scenarios"]), cfg["metric"], int(cfg["repeats"])
+    print(f"metric={metric} repeats={repeats} (medians; one process = one core)")
+    s = bench_scoring(scenario_dir, metric, repeats)
+    print(f"[1] scoring one trajectory from a built cache, {s['scenes']} scenes: {s['load_and_score_ms']:.2f} ms/scene "
+          f"(load {s['load_ms']:.2f} + score {s['score_ms']:.2f}) = {s['scenes_per_s_per_core']:.0f} scenes/s/core")
+    if "pdm_closed_ms" in s:
+        print(f"    PDM-Closed planning ({s['pdm_closed_scenes']} scenes without reference): "
+              f"{s['pdm_closed_ms']:.2f} ms/scene")
+    else:
+        print(f"    PDM-Closed planning: {s['pdm_closed']}")
+    p = bench_proposals(scenario_dir, metric, repeats, int(cfg["proposals"]), int(cfg["seed"]))
+    print(f"[2] {p['proposals']} proposals of {p['scene']}: {p['seconds']:.3f} s ({p['ms_per_proposal']:.3f} ms each)")
+    if int(cfg["build_scenes"]) > 0:
+        try:
+            b = bench_build(cfg)
+            print(f"[3] metric-cache build on {b['data_root']}: {b['built']} scenes in {b['seconds']:.2f} s = "
+                  f"{b['scenes_per_s']:.1f} scenes/s/core ({b['failed']} failed"
+                  + (f"; first: {b['first_failure']})" if b["failed"] else ")"))
+        except Exception as exc:
+            print(f"[3] metric-cache build: not measured ({type(exc).__name__}: {exc})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
