@@ -1,0 +1,154 @@
+"""One log of the synthetic world: spawn traffic and the ego, step everything together, keep 2 Hz keyframes.
+
+The world steps at 4 Hz (IDM is stable there and it keeps a log to about a second of CPU); every second step
+is a keyframe, like OpenScene keeping every 10th 20 Hz LiDAR sweep. A short warm-up lets queues form before
+the first keyframe, so the first frames already look like traffic rather than a freshly spawned grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from navsim_io.geometry import rotate_vectors, wrap_angle
+from navsim_io.synthetic.expert import (EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER, Expert,
+                                        plan_lanes, plan_route)
+from navsim_io.synthetic.lanepath import LanePath
+from navsim_io.synthetic.town import Town
+from navsim_io.synthetic.traffic import Vehicle, agent_state, draw_size, spawn_traffic
+
+DT = 0.25
+STEPS_PER_FRAME = 2
+WARMUP_S = 3.0
+RECORD_RADIUS = 90.0
+LIGHT_RADIUS = 100.0
+
+
+@dataclass
+class TrafficConfig:
+    density: float = 1 / 45.0        # vehicles per metre of lane (plus a 9 m minimum spacing)
+    pedestrians: int = 60
+    lead_prob: float = 0.7           # a vehicle spawned ahead of the ego in its lane
+    lead_brake_prob: float = 0.6     # ... that brakes hard at some point
+    brake_prob: float = 0.08         # any other vehicle that brakes hard once
+    start_stopped_prob: float = 0.15
+
+
+@dataclass
+class FrameState:
+    t: float
+    ego_pose: np.ndarray
+    ego_velocity: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    ego_acceleration: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    yaw_rate: float = 0.0
+    agents: list[dict] = field(default_factory=list)
+    lights: list[tuple[int, str]] = field(default_factory=list)
+    flags: dict = field(default_factory=dict)
+
+
+@dataclass
+class LogTrace:
+    location: str
+    route: list[int]
+    frames: list[FrameState]
+
+
+def _choose_start(town: Town, rng: np.random.Generator) -> tuple[int, float]:
+    """A start lane and position; half of the logs start 25-90 m before a junction, where NAVSIM is hard."""
+    lanes = sorted(f for f, ln in town.lanes.items() if not ln.is_connector and ln.length > 45.0)
+    fid = lanes[int(rng.integers(len(lanes)))]
+    length = town.lanes[fid].length
+    if rng.random() < 0.5:
+        return fid, float(max(5.0, length - rng.uniform(25.0, 90.0)))
+    return fid, float(rng.uniform(5.0, length - 35.0))
+
+
+def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, cfg: TrafficConfig) -> LogTrace:
+    """Simulate `num_frames` keyframes; `token(kind, i)` names tracks deterministically."""
+    start_lane, start_s = _choose_start(town, rng)
+    duration = WARMUP_S + num_frames * STEPS_PER_FRAME * DT
+    route = plan_route(town, start_lane, rng, 600.0)
+    lane = town.lanes[start_lane]
+    v_init = 0.0 if rng.random() < cfg.start_stopped_prob else float(rng.uniform(0.5, 0.9)) * lane.speed_limit
+    ego = Expert(town, rng, start_lane, start_s, route, v_init)
+    start_xy = ego.path.pose(start_s)[:2]
+    traffic = spawn_traffic(town, rng, token, cfg.density, cfg.pedestrians, start_xy)
+    for veh in traffic.vehicles:
+        if veh.category == "vehicle" and not veh.stalled and rng.random() < cfg.brake_prob:
+            veh.brake_at = float(rng.uniform(0.0, duration))
+            veh.brake_decel = float(rng.uniform(3.0, 6.0))
+            veh.brake_hold = float(rng.uniform(0.5, 3.0))
+    if rng.random() < cfg.lead_prob:
+        gap = float(rng.uniform(14.0, 40.0))
+        lead_s = start_s + gap
+        lead_xy = ego.path.pose(lead_s)[:2]
+        traffic.vehicles = [v for v in traffic.vehicles if np.linalg.norm(v.pose()[:2] - lead_xy) > 10.0]
+        ln, wd, ht = draw_size(rng, "vehicle")
+        lead = Vehicle(token("lead", 0), "vehicle", LanePath(town, plan_lanes(town, start_lane, route)), lead_s,
+                       v_init * float(rng.uniform(0.8, 1.1)), float(rng.uniform(0.8, 1.0)), ln, wd, ht,
+                       rng=np.random.default_rng(rng.integers(2 ** 32)))
+        if rng.random() < cfg.lead_brake_prob:
+            lead.brake_at = float(rng.uniform(WARMUP_S + 1.0, max(WARMUP_S + 1.5, WARMUP_S + 0.6 * (duration -
+                                                                                              WARMUP_S))))
+            lead.brake_decel = float(rng.uniform(3.5, 7.0))
+            lead.brake_speed = 0.0 if rng.random() < 0.7 else float(rng.uniform(1.0, 4.0))
+            lead.brake_hold = float(rng.uniform(1.0, 4.0))
+        traffic.vehicles.append(lead)
+
+    n_steps = int(round(duration / DT))
+    first_record = int(round(WARMUP_S / DT))
+    poses, frames = [], []
+    for step in range(n_steps + 2):
+        t = step * DT
+        records, agents = traffic.snapshot(t, [(ego.path, ego.s + REAR_AXLE_TO_CENTER + 2.6, ego.v)])
+        ego_pose = ego.pose(t)
+        poses.append(ego_pose)
+        if step >= first_record and (step - first_record) % STEPS_PER_FRAME == 0 and len(frames) < num_frames:
+            frames.append(_keyframe(town, ego, t, ego_pose, records, agents))
+        if len(frames) == num_frames and step > first_record + (num_frames - 1) * STEPS_PER_FRAME + 1:
+            break
+        ego_agent = dict(track="ego", category="vehicle", pose=_ego_center(ego_pose), speed=ego.v,
+                         size=(EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT), static=False)
+        traffic.step(DT, t, agent_state(records + [ego_agent], agents.approaching), ego_pose[:2])
+        ego.step(DT, t, agents)
+    _fill_dynamics(frames, np.array(poses), first_record)
+    return LogTrace(town.location, list(ego.route), frames)
+
+
+def _ego_center(rear_axle_pose: np.ndarray) -> np.ndarray:
+    p = rear_axle_pose.copy()
+    p[:2] += REAR_AXLE_TO_CENTER * np.array([np.cos(p[2]), np.sin(p[2])])
+    return p
+
+
+def _keyframe(town: Town, ego: Expert, t: float, ego_pose: np.ndarray, records: list[dict], agents) -> FrameState:
+    near = [r for r in records if np.linalg.norm(r["pose"][:2] - ego_pose[:2]) < RECORD_RADIUS]
+    lights = [(fid, town.light_state(fid, t)) for fid in town.signalled_connectors()
+              if np.linalg.norm(town.lanes[fid].centerline[0] - ego_pose[:2]) < LIGHT_RADIUS]
+    gap, v_lead, j = ego.last_lead
+    lane = town.lanes[ego.current_lane()]
+    flags = {
+        "lead_track": agents.ids[j] if j >= 0 and gap < 40.0 else None,
+        "lead_speed": float(v_lead) if j >= 0 and gap < 40.0 else None,
+        "lead_stopped": bool(j >= 0 and gap < 30.0 and abs(v_lead) < 0.5),
+        "red_light": bool(np.isfinite(ego.last_stop_gap) and ego.last_stop_gap < 40.0),
+        "turn": lane.turn if lane.is_connector and lane.turn in ("left", "right") else "",
+        "lane_change": ego.in_lane_change(t),
+        "speed": float(ego.v),
+    }
+    return FrameState(t=t, ego_pose=ego_pose.copy(), agents=[dict(r) for r in near], lights=lights, flags=flags)
+
+
+def _fill_dynamics(frames: list[FrameState], poses: np.ndarray, first_record: int) -> None:
+    """Ego velocity, acceleration (own frame) and yaw rate from central differences of the 10 Hz poses."""
+    vel = np.gradient(poses[:, :2], DT, axis=0)
+    acc = np.gradient(vel, DT, axis=0)
+    yaw_rate = np.gradient(np.unwrap(poses[:, 2]), DT)
+    for i, frame in enumerate(frames):
+        k = first_record + i * STEPS_PER_FRAME
+        h = poses[k, 2]
+        frame.ego_velocity = rotate_vectors(vel[k], -h)
+        frame.ego_acceleration = rotate_vectors(acc[k], -h)
+        frame.yaw_rate = float(yaw_rate[k])
+        frame.ego_pose[2] = float(wrap_angle(frame.ego_pose[2]))

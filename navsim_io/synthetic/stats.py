@@ -1,0 +1,118 @@
+"""Scene windows of the generated logs, NAVSIM-like navtest selection, and the generator's statistics.
+
+Works on the per-frame summaries the log writer returns (ego pose, velocity, command and the simulator's event
+flags), so statistics need no second pass over the written files.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from navsim_io.geometry import absolute_to_relative_se2, wrap_angle
+
+TRAJ_FRAMES = 8                # 4 s at 2 Hz: the horizon planners are scored on
+STATIC_DISPLACEMENT = 1.0      # m in 4 s: "near-static"
+CV_FINAL_ERROR = 2.0           # m: constant velocity already matches the human
+CV_HEADING_ERROR = 0.1         # rad
+BRAKING_DROP = 0.75            # m/s lost by the lead in 0.5 s (>= 1.5 m/s^2)
+SPEED_BINS = (0.0, 0.5, 3.0, 6.0, 9.0, 12.0, 15.0, 100.0)
+
+
+def scene_windows(summaries: list[dict], num_history: int, num_future: int) -> list[dict]:
+    """NAVSIM windows with frame_interval 1 (every frame with full history and future), with what they contain."""
+    out = []
+    for log in summaries:
+        frames = log["frames"]
+        for start in range(0, len(frames) - (num_history + num_future) + 1):
+            cur = start + num_history - 1
+            window = frames[start: start + num_history + num_future]
+            future = frames[cur + 1: cur + 1 + TRAJ_FRAMES]
+            out.append({"log_name": log["log_name"], "token": frames[cur]["token"], "current": frames[cur],
+                        "window": window, "future": future})
+    return out
+
+
+def _cv_errors(window: dict) -> tuple[float, float, float]:
+    """Human 4 s displacement, constant-velocity final position error and max heading error."""
+    cur = window["current"]
+    origin = np.array(cur["pose"])
+    human = absolute_to_relative_se2(origin, np.array([f["pose"] for f in window["future"]]))
+    t = 0.5 * np.arange(1, len(human) + 1)
+    v = np.array(cur["velocity"])
+    cv = np.stack([v[0] * t, v[1] * t], axis=1)
+    displacement = float(np.hypot(*human[-1, :2]))
+    fde = float(np.hypot(*(human[-1, :2] - cv[-1])))
+    heading_err = float(np.max(np.abs(wrap_angle(human[:, 2]))))
+    return displacement, fde, heading_err
+
+
+def select_navtest(windows: list[dict], cv_scores: dict[str, float | None] | None = None,
+                   solved: float = 0.8) -> list[dict]:
+    """Keep scenes that are not near-static and that a constant-velocity plan does not already solve.
+
+    With `cv_scores` (token -> constant-velocity PDMS, None = unscorable) "solved" means PDMS >= `solved`;
+    without, a geometric proxy: the CV plan ends within 2 m of the human and its heading never errs by 0.1 rad.
+    """
+    keep = []
+    for w in windows:
+        displacement, fde, heading_err = _cv_errors(w)
+        if displacement < STATIC_DISPLACEMENT:
+            continue
+        if cv_scores is None:
+            if fde < CV_FINAL_ERROR and heading_err < CV_HEADING_ERROR:
+                continue
+        elif cv_scores.get(w["token"]) is not None and cv_scores[w["token"]] >= solved:
+            continue
+        keep.append(w)
+    return keep
+
+
+def moving_windows(windows: list[dict]) -> list[dict]:
+    """The windows that are not near-static (the candidates the PDM-based filter scores)."""
+    return [w for w in windows if _cv_errors(w)[0] >= STATIC_DISPLACEMENT]
+
+
+def _lead_braking(frames: list[dict]) -> bool:
+    for a, b in zip(frames[:-1], frames[1:]):
+        if a["lead_track"] and a["lead_track"] == b["lead_track"] and a["lead_speed"] is not None \
+                and b["lead_speed"] is not None and a["lead_speed"] - b["lead_speed"] >= BRAKING_DROP:
+            return True
+    return False
+
+
+def dataset_statistics(windows: list[dict]) -> dict:
+    """Scenes, driving-command shares, speed distribution and event shares (over current frame + 4 s).
+
+    turn = the ego is on a left/right-turn lane connector of a junction; lane_change = a lane change is under way.
+    """
+    n = len(windows)
+    if n == 0:
+        return {"scenes": 0}
+    commands = np.bincount([w["current"]["command"] for w in windows], minlength=4) / n
+    speeds = np.array([w["current"]["speed"] for w in windows])
+    hist = np.histogram(speeds, bins=SPEED_BINS)[0] / n
+    events = {"braking_or_stopped_lead": 0, "braking_lead": 0, "stopped_lead": 0, "red_light": 0, "turn": 0,
+              "heading_change_over_30deg": 0, "lane_change": 0}
+    for w in windows:
+        span = [w["current"]] + w["future"]
+        braking = _lead_braking(span)
+        stopped = any(f["lead_stopped"] for f in span)
+        events["braking_lead"] += braking
+        events["stopped_lead"] += stopped
+        events["braking_or_stopped_lead"] += braking or stopped
+        events["red_light"] += any(f["red_light"] for f in span)
+        events["turn"] += any(f["turn"] for f in span)
+        headings = np.unwrap([f["pose"][2] for f in span])
+        events["heading_change_over_30deg"] += bool(np.max(np.abs(headings - headings[0])) > np.radians(30))
+        events["lane_change"] += any(f["lane_change"] for f in span)
+    return {
+        "scenes": n,
+        "logs": len({w["log_name"] for w in windows}),
+        "driving_command": {k: round(float(v), 4) for k, v in zip(("left", "straight", "right", "unknown"),
+                                                                   commands)},
+        "speed_mps": {"mean": round(float(speeds.mean()), 3),
+                      **{f"p{q}": round(float(np.percentile(speeds, q)), 3) for q in (10, 50, 90)},
+                      "histogram": {f"{lo:g}-{hi:g}": round(float(h), 4)
+                                    for lo, hi, h in zip(SPEED_BINS[:-1], SPEED_BINS[1:], hist)}},
+        "share": {k: round(v / n, 4) for k, v in events.items()},
+    }

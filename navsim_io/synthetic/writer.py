@@ -1,0 +1,230 @@
+"""Write a complete synthetic NAVSIM dataset: maps, per-log pickles, camera JPEGs, LiDAR PCDs, split YAMLs.
+
+Layout (the tree `navsim_io.paths.DatasetPaths` expects):
+
+    <out>/maps/                          nuplan-maps-v1.0 root, one town per location
+    <out>/navsim_logs/{trainval,test}/   <log>.pkl
+    <out>/sensor_blobs/{trainval,test}/  <log>/<CHANNEL>/<token>.jpg, <log>/MergedPointCloud/<token>.pcd
+    <out>/splits/                        navtrain.yaml, navtest.yaml (+ scene_filter/)
+    <out>/synthetic_dataset.json         preset, seed, statistics (no timings: the file is part of the output)
+
+Every log gets its own RNG from (seed, split, index) and tokens are hashes of (seed, log, what), so the output
+does not depend on the number of workers or on scheduling, and the same seed gives byte-identical files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from navsim_io.geometry import absolute_to_relative_se2, rotate_vectors
+from navsim_io.logs import CAMERA_CHANNELS, LIDAR_CHANNEL, link_frames, make_frame, write_log
+from navsim_io.maps.writer import write_maps_root
+from navsim_io.scene import SceneFilter
+from navsim_io.sensors import atomic_write_bytes, write_jpeg, write_pcd
+from navsim_io.splits import write_split
+from navsim_io.synthetic.camera import CameraRenderer, PreparedParts, camera_rig
+from navsim_io.synthetic.commands import driving_command
+from navsim_io.synthetic.ground import build_ground
+from navsim_io.synthetic.lidar import LidarScanner
+from navsim_io.synthetic.presets import Preset
+from navsim_io.synthetic.scenery import frame_parts
+from navsim_io.synthetic.simulation import simulate_log
+from navsim_io.synthetic.difficulty import CV_SOLVED_PDMS, constant_velocity_scores
+from navsim_io.synthetic.stats import dataset_statistics, moving_windows, scene_windows, select_navtest
+from navsim_io.synthetic.town import LOCATIONS, build_town, town_map_layers
+
+MARKER = "synthetic_dataset.json"
+PARTIAL = "synthetic_dataset.partial"  # present while a generation runs (or was interrupted)
+SPLITS = (("navtrain", "trainval"), ("navtest", "test"))
+ANNOTATION_RADIUS = 80.0
+TIMESTAMP_BASE = 1_620_000_000_000_000  # µs; log k starts k hours later
+NUM_HISTORY, NUM_FUTURE = 4, 10
+
+
+def token16(*parts) -> str:
+    """Deterministic 16-hex-char token (nuPlan token length) from any parts."""
+    return hashlib.blake2b(":".join(str(p) for p in parts).encode(), digest_size=8).hexdigest()
+
+
+@dataclass(frozen=True)
+class LogJob:
+    out: str
+    split: str
+    log_name: str
+    location: str
+    seed: int
+    index: int
+    preset: Preset
+
+
+class _World:
+    """Per-process cache of what is shared by all logs of one town: map, ground raster, renderers, scanner."""
+
+    cache: dict = {}
+
+    @classmethod
+    def get(cls, location: str, seed: int, preset: Preset):
+        key = (location, seed, preset.front_hw, preset.other_hw, preset.lidar)
+        if key not in cls.cache:
+            town = build_town(location, seed)
+            ground = build_ground(town)
+            rig = camera_rig(preset.front_hw, preset.other_hw)
+            renderers = {ch: CameraRenderer(calib, hw, ground) for ch, (calib, hw) in rig.items()}
+            calibs = {ch: c for ch, (c, _) in rig.items()}
+            cls.cache[key] = (town, calibs, renderers, LidarScanner(preset.lidar, ground))
+        return cls.cache[key]
+
+
+def _annotations(agents: list[dict], ego_pose: np.ndarray):
+    keep = [a for a in agents if np.hypot(*(a["pose"][:2] - ego_pose[:2])) < ANNOTATION_RADIUS]
+    keep.sort(key=lambda a: a["track"])
+    n = len(keep)
+    boxes = np.zeros((n, 7))
+    velocities = np.zeros((n, 3))
+    if n:
+        poses = np.array([a["pose"] for a in keep])
+        local = absolute_to_relative_se2(ego_pose, poses)
+        sizes = np.array([a["size"] for a in keep])
+        boxes[:, 0:2] = local[:, :2]
+        boxes[:, 2] = sizes[:, 2] / 2
+        boxes[:, 3:6] = sizes
+        boxes[:, 6] = local[:, 2]
+        speeds = np.array([a["speed"] for a in keep])
+        global_v = np.stack([speeds * np.cos(poses[:, 2]), speeds * np.sin(poses[:, 2])], axis=1)
+        velocities[:, :2] = rotate_vectors(global_v, -ego_pose[2])
+    return boxes, [a["category"] for a in keep], velocities, [a["track"] for a in keep]
+
+
+def generate_log(job: LogJob) -> dict:
+    """Simulate, render and write one log; return what the split filter and statistics need."""
+    preset = job.preset
+    town, calibs, renderers, scanner = _World.get(job.location, job.seed, preset)
+    rng = np.random.default_rng([job.seed, 0 if job.split == "trainval" else 1, job.index])
+    sensor_rng = np.random.default_rng([job.seed, 2 if job.split == "trainval" else 3, job.index])
+    trace = simulate_log(town, rng, preset.frames_per_log, lambda kind, i: token16(job.seed, job.log_name, kind, i),
+                         preset.traffic)
+    out = Path(job.out)
+    blobs = out / "sensor_blobs" / job.split / job.log_name
+    route = [str(g) for g in trace.route]
+    scene_token = token16(job.seed, job.log_name, "scene")
+    frames, summary_frames = [], []
+    t0 = TIMESTAMP_BASE + job.index * 3_600_000_000 + (0 if job.split == "trainval" else 10 ** 12)
+    for i, state in enumerate(trace.frames):
+        token = token16(job.seed, job.log_name, "frame", i)
+        boxes, names, velocities, tracks = _annotations(state.agents, state.ego_pose)
+        command = driving_command(town.lanes, trace.route, state.ego_pose)
+        frames.append(make_frame(
+            token=token, log_name=job.log_name, timestamp=t0 + i * 500_000, ego_pose=state.ego_pose,
+            ego_velocity=state.ego_velocity, ego_acceleration=state.ego_acceleration, cameras=calibs,
+            map_location=job.location, roadblock_ids=route, driving_command=command, boxes=boxes, box_names=names,
+            box_velocities=velocities, track_tokens=tracks,
+            instance_tokens=[token16(token, t) for t in tracks],
+            traffic_lights=[(fid, s == "red") for fid, s in state.lights], frame_idx=i, scene_token=scene_token,
+            scene_name=f"log-{job.index:04d}-{scene_token}", log_token=token16(job.seed, job.log_name, "log"),
+            vehicle_name="synthetic-pacifica", yaw_rate=state.yaw_rate))
+        parts = PreparedParts(frame_parts(boxes, names, tracks, town, state.t, state.ego_pose))
+        for channel in CAMERA_CHANNELS:
+            write_jpeg(blobs / channel / f"{token}.jpg", renderers[channel].render(state.ego_pose, parts),
+                       quality=preset.jpeg_quality)
+        solids = frame_parts(boxes, names, tracks, town, state.t, state.ego_pose, detailed=False)
+        write_pcd(blobs / LIDAR_CHANNEL / f"{token}.pcd", scanner.scan(state.ego_pose, solids, sensor_rng))
+        summary_frames.append({"token": token, "pose": [float(v) for v in state.ego_pose],
+                               "velocity": [float(v) for v in state.ego_velocity], "command": int(command),
+                               **state.flags})
+    link_frames(frames)
+    write_log(out / "navsim_logs" / job.split / f"{job.log_name}.pkl", frames)
+    return {"log_name": job.log_name, "split": job.split, "location": job.location, "frames": summary_frames}
+
+
+def log_jobs(out: Path, preset: Preset, seed: int) -> list[LogJob]:
+    """Train logs and test logs (disjoint, each with its own RNG), cycling through the four towns."""
+    jobs = []
+    for split, count in (("trainval", preset.train_logs), ("test", preset.test_logs)):
+        for i in range(count):
+            location = LOCATIONS[i % len(LOCATIONS)]
+            short = location.split("-")[2]
+            jobs.append(LogJob(str(out), split, f"synthetic-{seed}_{split}_{i:04d}_{short}", location, seed, i,
+                               preset))
+    return jobs
+
+
+def _prepare(out: Path) -> None:
+    """Clear a previous (or interrupted) synthetic dataset in `out`; refuse to touch a folder that is not one."""
+    ours = (out / MARKER).exists() or (out / PARTIAL).exists()
+    if out.exists() and any(out.iterdir()) and not ours:
+        raise FileExistsError(f"{out}: not empty and not a synthetic dataset (no {MARKER}); choose another out=")
+    for sub in ("maps", "navsim_logs", "sensor_blobs", "splits", MARKER):
+        path = out / sub
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / PARTIAL).write_text("generation in progress or interrupted; rerun to regenerate\n")
+
+
+def generate_dataset(out, preset: Preset, seed: int = 0, workers: int = 1, progress: bool = True) -> dict:
+    """Generate the whole dataset into `out`; returns the statistics dict also stored in synthetic_dataset.json."""
+    out = Path(out)
+    _prepare(out)
+    write_maps_root(out / "maps", {loc: town_map_layers(build_town(loc, seed)) for loc in LOCATIONS})
+    jobs = log_jobs(out, preset, seed)
+    summaries = _run(jobs, workers, progress)
+    windows = {split: scene_windows([s for s in summaries if s["split"] == split], NUM_HISTORY, NUM_FUTURE)
+               for split in ("trainval", "test")}
+    candidates: dict[str, list[str]] = {}
+    for w in moving_windows(windows["test"]):
+        candidates.setdefault(w["log_name"], []).append(w["token"])
+    cv_scores = constant_velocity_scores(out, "test", candidates, NUM_HISTORY, NUM_FUTURE, workers)
+    chosen = {"navtrain": windows["trainval"], "navtest": select_navtest(windows["test"], cv_scores,
+                                                                         CV_SOLVED_PDMS)}
+    for name, data_split in SPLITS:
+        logs = sorted({w["log_name"] for w in windows[data_split]})
+        scene_filter = SceneFilter(num_history_frames=NUM_HISTORY, num_future_frames=NUM_FUTURE, frame_interval=1,
+                                   has_route=True, log_names=logs, tokens=[w["token"] for w in chosen[name]])
+        write_split(out / "splits", name, data_split, scene_filter)
+    stats = {name: dataset_statistics(chosen[name]) for name, _ in SPLITS}
+    meta = {"preset": asdict(preset), "seed": seed, "logs": {split: sum(s["split"] == split for s in summaries)
+                                                                 for split in ("trainval", "test")},
+            "frames": sum(len(s["frames"]) for s in summaries), "statistics": stats,
+            "navtest_filter": f"drop near-static scenes (human moves < 1 m in 4 s) and scenes the constant-velocity "
+                              f"agent already solves (its PDMS v1.1 by navsim_io.pdm >= {CV_SOLVED_PDMS}); "
+                              f"navtrain keeps every window",
+            "navtest_candidates": sum(len(v) for v in candidates.values()),
+            "navtest_constant_velocity_solved": sum(1 for v in cv_scores.values()
+                                                    if v is not None and v >= CV_SOLVED_PDMS),
+            "navtest_unscored": sum(1 for v in cv_scores.values() if v is None)}
+    atomic_write_bytes(out / MARKER, (json.dumps(meta, indent=1, sort_keys=True) + "\n").encode())
+    (out / PARTIAL).unlink()
+    return meta
+
+
+def _run(jobs: list[LogJob], workers: int, progress: bool) -> list[dict]:
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(jobs), unit="log", desc="synthetic logs")
+    results = []
+    if workers <= 1:
+        for job in jobs:
+            results.append(generate_log(job))
+            if bar:
+                bar.update(1)
+    else:
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+        # imap returns results in job order, so the output does not depend on scheduling
+        with ctx.Pool(workers) as pool:
+            for result in pool.imap(generate_log, jobs, chunksize=1):
+                results.append(result)
+                if bar:
+                    bar.update(1)
+    if bar:
+        bar.close()
+    return results

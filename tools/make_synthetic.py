@@ -1,0 +1,59 @@
+"""Generate a synthetic NAVSIM-format dataset (maps, logs, cameras, LiDAR, navtrain / navtest splits).
+
+    python tools/make_synthetic.py preset=default seed=0 out=data/synthetic workers=2
+
+preset: tiny (tests, seconds) | default (the main job's data) | large. out defaults to the project's data dir
+($DEMO_E2E_DATA or <repo>/data/synthetic). Same seed -> byte-identical dataset, whatever the number of workers.
+Prints the statistics that are also stored in <out>/synthetic_dataset.json.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from navsim_io.config import parse_tool_args
+from navsim_io.paths import default_synthetic_root
+from navsim_io.synthetic import generate_dataset, get_preset
+
+DEFAULTS = {"preset": "default", "seed": 0, "out": None, "workers": 2, "train_logs": None, "test_logs": None,
+            "frames_per_log": None}
+
+
+def _dir_size(path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def print_statistics(meta: dict) -> None:
+    for split, st in meta["statistics"].items():
+        print(f"\n[{split}] {st['scenes']} scenes from {st.get('logs', 0)} logs")
+        if not st["scenes"]:
+            continue
+        print("  driving command: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in st["driving_command"].items()))
+        sp = st["speed_mps"]
+        print(f"  speed m/s: mean {sp['mean']:.2f}, p10 {sp['p10']:.2f}, p50 {sp['p50']:.2f}, p90 {sp['p90']:.2f}")
+        print("  speed histogram: " + ", ".join(f"{k}: {100 * v:.1f}%" for k, v in sp["histogram"].items()))
+        print("  scenes with: " + ", ".join(f"{k.replace('_', ' ')} {100 * v:.1f}%" for k, v in st["share"].items()))
+    print(f"\nnavtest filter: {meta['navtest_filter']}")
+
+
+def main(argv=None) -> None:
+    cfg = parse_tool_args(argv, DEFAULTS, __doc__)
+    overrides = {k: int(cfg[k]) for k in ("train_logs", "test_logs", "frames_per_log") if cfg[k] is not None}
+    preset = get_preset(str(cfg["preset"]), **overrides)
+    out = default_synthetic_root() if cfg["out"] is None else Path(cfg["out"])
+    print(f"preset {preset.name}: {preset.train_logs} train + {preset.test_logs} test logs x {preset.frames_per_log} "
+          f"frames, front cameras {preset.front_hw[1]}x{preset.front_hw[0]}, others {preset.other_hw[1]}x"
+          f"{preset.other_hw[0]}, LiDAR {preset.lidar.rings}x{preset.lidar.azimuth_steps} beams -> {out}")
+    start = time.perf_counter()
+    meta = generate_dataset(out, preset, seed=int(cfg["seed"]), workers=int(cfg["workers"]), progress=True)
+    elapsed = time.perf_counter() - start
+    print_statistics(meta)
+    size = _dir_size(out)
+    print(f"\n{meta['frames']} frames in {elapsed:.1f} s ({meta['frames'] / elapsed:.1f} frames/s, "
+          f"workers={cfg['workers']}); dataset size {size / 1e6:.1f} MB at {out}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
