@@ -242,3 +242,88 @@ def test_other_trajectory_samplings_are_scored(tmp_path):
                        TrajectorySampling(num_poses=40, interval_length=0.1))
     result = _run(tmp_path, ScriptedAgent({"t": dense}), ["t"], cache)
     assert result.rows[0]["valid"] and result.rows[0]["score"] == pytest.approx(1.0)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# v2: two-frame extended comfort pairs consecutive frames of a log after all are scored (pdm_score.md §6.7).
+#   logA: a0 (t = 0), a1 (0.5), a2 (1.0), a3 (1.5, agent fails), a4 (2.0), a5 (2.5), s0 (3.0, SYNTHETIC)
+#   logB: b0 (0.25), alone in its log although within 0.55 s of a0 and a1
+# Pairs: a1<-a0 (same plan: EC 1), a2<-a1 (a braking plan after a cruising one: EC 0), a5<-a4 (EC 1); a0, a4
+# (its predecessor failed, a2 is 1 s earlier), s0 and b0 have EC NaN and keep the /14 score.
+
+FRAMES = {"a0": ("logA", 0.0), "a1": ("logA", 0.5), "a2": ("logA", 1.0), "a3": ("logA", 1.5), "a4": ("logA", 2.0),
+          "a5": ("logA", 2.5), "s0": ("logA", 3.0), "b0": ("logB", 0.25)}
+
+
+def _two_frame_setup(tmp_path):
+    cache = MetricCache(tmp_path / "cache")
+    for token, (log, t) in FRAMES.items():
+        world = straight_world(token=token)
+        world.timestamp_us = 1_600_000_000_000_000 + int(round(t * 1e6))
+        if token == "s0":
+            world.human_poses = None  # SYNTHETIC scene
+        save_world(cache.path_for(log, token), world, log, "v2")
+    cache.refresh()
+    outputs = {t: straight_trajectory(5.0) for t in FRAMES}
+    outputs["a2"] = straight_trajectory(2.0)
+    outputs["a3"] = _raw_trajectory(np.full((8, 3), np.nan))
+    return sorted(FRAMES), outputs, cache
+
+
+def test_v2_pairs_consecutive_frames_and_injects_two_frame_comfort(tmp_path):
+    from navsim_io.pdm.comfort import two_frame_extended_comfort
+    from navsim_io.pdm.scorer import score_and_simulate
+
+    tokens, outputs, cache = _two_frame_setup(tmp_path)
+    result = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, metric="v2")
+    rows = {r["token"]: r for r in result.rows}
+    assert ev.adjacent_frames(ev.RowLog(tmp_path / "out" / "pdm_score.rows.csv", "v2").read().values()) == \
+        {"a1": "a0", "a2": "a1", "a5": "a4"}
+    ec = {t: r["two_frame_extended_comfort"] for t, r in rows.items()}
+    assert ec["a1"] == 1.0 and ec["a2"] == 0.0 and ec["a5"] == 1.0
+    assert all(math.isnan(ec[t]) for t in ("a0", "a3", "a4", "s0", "b0"))
+    # a2's EC from its own and a1's simulated states, 0.5 s apart
+    _, cruise = score_and_simulate(cache.load("a1"), outputs["a1"].poses[None], "v2")
+    _, brake = score_and_simulate(cache.load("a2"), outputs["a2"].poses[None], "v2")
+    assert two_frame_extended_comfort(brake, cruise, 0.5)[0] == 0.0
+    # scores: working CSV = single-frame /14 scores; final = (..14-weight sum.. + 2 EC) / 16 where paired
+    single = ev.RowLog(tmp_path / "out" / "pdm_score.rows.csv", "v2").read()
+    for token, row in rows.items():
+        if not row["valid"]:
+            continue
+        before = single[token]["score"]
+        assert math.isnan(single[token]["two_frame_extended_comfort"])
+        if math.isnan(ec[token]):
+            assert row["score"] == before
+        else:
+            multiplier = row["no_at_fault_collisions"] * row["drivable_area_compliance"] * \
+                row["driving_direction_compliance"] * row["traffic_light_compliance"]
+            assert row["score"] == pytest.approx((before * 14 + multiplier * 2 * ec[token]) / 16, abs=1e-12)
+    assert rows["a2"]["score"] < single["a2"]["score"]
+    # the CSV and its average_all_frames row (skipna mean: EC over the 3 paired frames, a3 failed)
+    with open(result.csv_path, newline="") as fh:
+        csv_rows = {r["token"]: r for r in csv.DictReader(fh)}
+    assert float(csv_rows["a2"]["two_frame_extended_comfort"]) == 0.0
+    assert csv_rows["a0"]["two_frame_extended_comfort"] == ""  # NaN, as NAVSIM writes it
+    average = csv_rows["average_all_frames"]
+    assert float(average["two_frame_extended_comfort"]) == pytest.approx(2 / 3)
+    valid_scores = [r["score"] for r in rows.values() if r["valid"]]
+    assert float(average["score"]) == pytest.approx(np.mean(valid_scores)) and average["valid"] == "False"
+    assert "EC" in ev.summary_table({"scripted": result})
+
+
+def test_v2_two_frame_comfort_survives_resume_and_shards(tmp_path):
+    tokens, outputs, cache = _two_frame_setup(tmp_path)
+    whole = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="whole", metric="v2")
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path, ScriptedAgent(outputs, interrupt_at="a2"), tokens, cache, out="run", metric="v2")
+    resumed_agent = ScriptedAgent(outputs)
+    resumed = _run(tmp_path, resumed_agent, tokens, cache, out="run", metric="v2")
+    assert "a1" not in resumed_agent.calls and resumed.csv_path.read_text() == whole.csv_path.read_text()
+    # every 2nd token per shard: each pair spans two shards, EC is computed when the shards are merged
+    for i in range(2):
+        shard = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="sharded", shard=(i, 2), metric="v2",
+                     workers=2 if i == 0 else 1)
+        assert all(math.isnan(r["two_frame_extended_comfort"]) for r in shard.rows)
+    merged = ev.merge_shards(tmp_path / "sharded")
+    assert merged.csv_path.read_text() == whole.csv_path.read_text()

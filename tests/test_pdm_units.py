@@ -263,3 +263,33 @@ def test_scenario_errors_name_file_and_field(tmp_path):
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(ScenarioError, match="broken.json: not valid JSON"):
         load_scenario(tmp_path / "broken.json")
+
+
+def test_path_interpolation_kernel_equals_numpy_interp_bit_for_bit():
+    # PDM-Closed's compiled interpolation must give np.interp's exact bits (clip to [1e-5, length], repeated
+    # arc lengths from duplicated centerline points, both ends), or the reference trajectories would drift.
+    from navsim_io.geometry import wrap_angle
+    from navsim_io.pdm.closed_planner import Path
+
+    rng = np.random.default_rng(3)
+    poses = np.cumsum(rng.uniform(0.0, 1.0, (60, 3)), axis=0)
+    poses[10] = poses[9]  # a zero-length segment
+    path = Path(poses)
+    distances = np.concatenate([rng.uniform(-1.0, path.length + 1.0, 500), path.progress, [0.0, 1e-5, path.length]])
+    clipped = np.clip(distances, 1e-5, path.length)
+    expected = np.stack([np.interp(clipped, path.progress, path.poses[:, i]) for i in range(3)], axis=-1)
+    expected[:, 2] = wrap_angle(expected[:, 2])
+    np.testing.assert_array_equal(path.interpolate(distances), expected)
+    assert path.interpolate(np.full((2, 3), 4.0)).shape == (2, 3, 3)
+
+
+def test_drivable_map_covered_equals_any_contains():
+    polygons = [MapPolygon("a", "roadblock", shapely.box(0, 0, 10, 10)),
+                MapPolygon("b", "roadblock", shapely.box(5, 5, 20, 20)),
+                MapPolygon("c", "lane", shapely.box(0, 0, 30, 2))]
+    dmap = DrivableMap(polygons)
+    points = np.random.default_rng(0).uniform(-2.0, 22.0, (7, 30, 2))
+    points[0, 0] = (10.0, 3.0)  # on a's boundary, outside b: not covered (strict interior)
+    for mask in (dmap.drivable, dmap.lanes, np.ones(3, bool)):
+        np.testing.assert_array_equal(dmap.covered(points, mask), dmap.contains(points, mask)[..., mask].any(-1))
+    assert not dmap.covered(points, dmap.drivable)[0, 0]

@@ -1,10 +1,12 @@
 """Benchmark the PDM evaluator: scoring throughput per core, many proposals of one scene, metric-cache build rate.
 
-  python tools/bench_pdm.py                       # v1.1 on tests/data/scenarios + the default dataset
+  python tools/bench_pdm.py                       # v1.1 and v2 on tests/data/scenarios + the default dataset
   python tools/bench_pdm.py metric=v2 repeats=9 proposals=1000
   python tools/bench_pdm.py build_scenes=0        # skip the metric-cache build measurement
+  python tools/bench_pdm.py clock=wall            # wall-clock instead of this process's CPU time
 
-Figures (medians over `repeats`, one process = one core):
+Figures (medians over `repeats`, one process = one core: BLAS/OpenMP pools are limited to 1 thread, and the
+default clock is the process CPU time, which a machine shared with other jobs distorts far less than wall time):
   1. scoring one trajectory from a built cache: per scene, load its .npz entry and score the scenario's candidate
      with its cached reference (simulation + scoring of agent and reference, as NAVSIM's 2-proposal batch);
      also the scoring part alone, and PDM-Closed planning where a scenario has no reference.
@@ -14,20 +16,26 @@ Figures (medians over `repeats`, one process = one core):
 
 from __future__ import annotations
 
-import statistics
-import sys
-import tempfile
-import time
-from pathlib import Path
+import os
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # before numpy is imported
+    os.environ.setdefault(_var, "1")
 
-from navsim_io.config import ConfigError, parse_tool_args
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from navsim_io.config import ConfigError, parse_tool_args  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULTS = {
     "scenarios": str(REPO / "tests" / "data" / "scenarios"),
-    "metric": "v1.1",
+    "metric": "both",  # v1.1 | v2 | both
+    "clock": "process",  # process (CPU time of this process) | wall
     "repeats": 5,
     "proposals": 1000,
     "build_scenes": 20,
@@ -37,6 +45,10 @@ DEFAULTS = {
     "splits_dir": None,
     "seed": 0,
 }
+
+
+CLOCKS = {"process": time.process_time, "wall": time.perf_counter}
+clock = time.process_time
 
 
 def _median_ms(samples: list[float]) -> float:
@@ -63,11 +75,11 @@ def bench_scoring(scenario_dir: Path, metric: str, repeats: int) -> dict:
         total, scoring, loading = [], [], []
         for _ in range(repeats):
             for s in with_ref:
-                t0 = time.perf_counter()
+                t0 = clock()
                 world = cache.load(s.world.token)
-                t1 = time.perf_counter()
+                t1 = clock()
                 score_proposals(world, s.candidate[None], metric, s.candidate_interval_s)
-                t2 = time.perf_counter()
+                t2 = clock()
                 loading.append(t1 - t0)
                 scoring.append(t2 - t1)
                 total.append(t2 - t0)
@@ -79,11 +91,13 @@ def bench_scoring(scenario_dir: Path, metric: str, repeats: int) -> dict:
     except ImportError as exc:
         out["pdm_closed"] = f"unavailable ({exc})"
         return out
+    for s in without_ref:  # warm-up: the scene context (drivable map, observation) is built once per world
+        plan(s.world, metric)
     for _ in range(repeats):
         for s in without_ref:
-            t0 = time.perf_counter()
+            t0 = clock()
             plan(s.world, metric)
-            planning.append(time.perf_counter() - t0)
+            planning.append(clock() - t0)
     out["pdm_closed_ms"] = _median_ms(planning) if planning else float("nan")
     out["pdm_closed_scenes"] = len(without_ref)
     return out
@@ -107,15 +121,15 @@ def bench_proposals(scenario_dir: Path, metric: str, repeats: int, count: int, s
     times = []
     for _ in range(repeats):
         scenario.world.cache.clear()  # every repeat starts from a freshly loaded world
-        t0 = time.perf_counter()
+        t0 = clock()
         rows = score_proposals(scenario.world, proposals, metric, scenario.candidate_interval_s)
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     assert len(rows) == count
     return {"scene": scenario.path.name, "proposals": count, "seconds": statistics.median(times),
             "ms_per_proposal": 1e3 * statistics.median(times) / count}
 
 
-def bench_build(cfg: dict) -> dict:
+def bench_build(cfg: dict, metric: str) -> dict:
     """Scenes per second of the metric-cache build (one worker) on the first `build_scenes` scenes of the split."""
     from dataclasses import replace
 
@@ -135,9 +149,11 @@ def bench_build(cfg: dict) -> dict:
     spec = LoaderSpec(paths.data_root / "navsim_logs" / data_split, paths.data_root / "sensor_blobs" / data_split,
                       replace(scene_filter, max_scenes=int(cfg["build_scenes"])), paths.maps_root)
     with tempfile.TemporaryDirectory() as tmp:
-        report = build_metric_cache(spec, MetricCache(tmp, metric=cfg["metric"]), workers=1, progress=False)
+        t0 = clock()
+        report = build_metric_cache(spec, MetricCache(tmp, metric=metric), workers=1, progress=False)
+        seconds = clock() - t0
     return {"data_root": str(paths.data_root), "built": report.built, "failed": len(report.failed),
-            "seconds": report.seconds, "scenes_per_s": report.built / report.seconds if report.seconds else 0.0,
+            "seconds": seconds, "scenes_per_s": report.built / seconds if seconds else 0.0,
             "first_failure": next(iter(report.failed.values()), None)}
 
 
@@ -147,8 +163,20 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    scenario_dir, metric, repeats = Path(cfg["scenarios"]), cfg["metric"], int(cfg["repeats"])
-    print(f"metric={metric} repeats={repeats} (medians; one process = one core)")
+    global clock
+    if cfg["clock"] not in CLOCKS or cfg["metric"] not in ("v1.1", "v2", "both"):
+        print(f"error: clock must be one of {sorted(CLOCKS)} and metric v1.1, v2 or both", file=sys.stderr)
+        return 2
+    clock = CLOCKS[cfg["clock"]]
+    metrics = ("v1.1", "v2") if cfg["metric"] == "both" else (cfg["metric"],)
+    for metric in metrics:
+        bench_metric(cfg, metric)
+    return 0
+
+
+def bench_metric(cfg: dict, metric: str) -> None:
+    scenario_dir, repeats = Path(cfg["scenarios"]), int(cfg["repeats"])
+    print(f"metric={metric} repeats={repeats} clock={cfg['clock']} (medians; one process = one core)")
     s = bench_scoring(scenario_dir, metric, repeats)
     print(f"[1] scoring one trajectory from a built cache, {s['scenes']} scenes: {s['load_and_score_ms']:.2f} ms/scene "
           f"(load {s['load_ms']:.2f} + score {s['score_ms']:.2f}) = {s['scenes_per_s_per_core']:.0f} scenes/s/core")
@@ -161,13 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[2] {p['proposals']} proposals of {p['scene']}: {p['seconds']:.3f} s ({p['ms_per_proposal']:.3f} ms each)")
     if int(cfg["build_scenes"]) > 0:
         try:
-            b = bench_build(cfg)
+            b = bench_build(cfg, metric)
             print(f"[3] metric-cache build on {b['data_root']}: {b['built']} scenes in {b['seconds']:.2f} s = "
                   f"{b['scenes_per_s']:.1f} scenes/s/core ({b['failed']} failed"
                   + (f"; first: {b['first_failure']})" if b["failed"] else ")"))
         except Exception as exc:
             print(f"[3] metric-cache build: not measured ({type(exc).__name__}: {exc})")
-    return 0
 
 
 if __name__ == "__main__":

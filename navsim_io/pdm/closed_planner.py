@@ -10,8 +10,11 @@ five proposals of a path within a step, and the t = 0 pose is the path point nea
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import shapely
+from numba import njit
 from shapely.ops import substring as shapely_substring
 
 from navsim_io.geometry import box_corners, wrap_angle
@@ -34,6 +37,38 @@ LEADING_AGENT_UPDATE_RATE = 2
 RED_LIGHT = "red_light"
 
 
+@njit(cache=True)
+def _interpolate_poses(distances, path_index, progress, poses, out) -> None:
+    """out[i] = (x, y, unwrapped heading) of path path_index[i] at arc length distances[i] clipped to
+    [1e-5, length]: NumPy's `np.interp` per column, the same operations (and so the same bits), without its
+    per-call overhead (PDM-Closed interpolates every proposal at every one of its 50 steps)."""
+    for i in range(distances.shape[0]):
+        xp, fp = progress[path_index[i]], poses[path_index[i]]
+        n = xp.shape[0]
+        x = min(max(distances[i], 1e-5), xp[n - 1])
+        lo, hi = 0, n  # j = the last index with xp[j] <= x (searchsorted right - 1)
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if xp[mid] <= x:
+                lo = mid + 1
+            else:
+                hi = mid
+        j = lo - 1
+        for c in range(3):
+            if j < 0:
+                out[i, c] = fp[0, c]
+            elif j >= n - 1 or xp[j] == x:
+                out[i, c] = fp[j, c]
+            else:
+                slope = (fp[j + 1, c] - fp[j, c]) / (xp[j + 1] - xp[j])
+                value = slope * (x - xp[j]) + fp[j, c]
+                if math.isnan(value):
+                    value = slope * (x - xp[j + 1]) + fp[j + 1, c]
+                    if math.isnan(value) and fp[j, c] == fp[j + 1, c]:
+                        value = fp[j, c]
+                out[i, c] = value
+
+
 class Path:
     """NAVSIM's PDMPath: poses with cumulative arc length, unwrapped heading and a shapely LineString."""
 
@@ -46,10 +81,9 @@ class Path:
         self.linestring = shapely.linestrings(self.poses[:, :2])
 
     def interpolate(self, distances) -> np.ndarray:
-        d = np.clip(np.asarray(distances, dtype=np.float64), 1e-5, self.length)
-        out = np.stack([np.interp(d, self.progress, self.poses[:, i]) for i in range(3)], axis=-1)
-        out[..., 2] = wrap_angle(out[..., 2])
-        return out
+        d = np.asarray(distances, dtype=np.float64)
+        return interpolate_on_paths(d.ravel(), np.zeros(d.size, dtype=np.int64), self.progress[None],
+                                    self.poses[None]).reshape(d.shape + (3,))
 
     def project(self, points_xy: np.ndarray) -> np.ndarray:
         return shapely.line_locate_point(self.linestring, shapely.points(points_xy))
@@ -60,6 +94,16 @@ class Path:
         if inside.sum() > 1:
             return shapely.linestrings(self.poses[inside, :2])
         return shapely_substring(self.linestring, start, end)
+
+
+def interpolate_on_paths(distances: np.ndarray, path_index: np.ndarray, progress: np.ndarray,
+                         poses: np.ndarray) -> np.ndarray:
+    """(n,) arc lengths on paths path_index of (n_paths, M) progress / (n_paths, M, 3) poses -> (n, 3) poses with
+    the heading wrapped to [-pi, pi]."""
+    out = np.empty((len(distances), 3))
+    _interpolate_poses(np.ascontiguousarray(distances, dtype=np.float64), path_index, progress, poses, out)
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
 
 
 def parallel_path(poses: np.ndarray, offset: float) -> np.ndarray:
@@ -119,20 +163,21 @@ class PlannerObservation:
                 self.red_polygons.append(drivable_map.polygon(light))
 
         footprint = shapely.Polygon(ego.footprint_coords(ego_state[None])[0, :4])
-        map0 = shapely.polygons(self.map_corners[0]) if len(order) else np.zeros(0, dtype=object)
-        self.collided = np.asarray(shapely.intersects(map0, footprint), dtype=bool)
+        # Every object polygon of every forecast map (objects then red lights), built in one call.
+        objects = shapely.polygons(self.map_corners) if len(order) else np.zeros((num_maps, 0), dtype=object)
+        lights = np.empty((num_maps, len(self.red_polygons)), dtype=object)
+        for i, polygon in enumerate(self.red_polygons):
+            lights[:, i] = polygon
+        self.map_polygons = np.concatenate([objects, lights], axis=1)
+        self.collided = np.asarray(shapely.intersects(objects[0], footprint), dtype=bool)
         self.red_collided = np.array([footprint.within(p) for p in self.red_polygons], dtype=bool)
-        self._polygons = {}
 
     def step_map(self, time_idx: int) -> int:
         return time_idx // OBSERVATION_SAMPLE_RES
 
     def polygons(self, map_idx: int) -> np.ndarray:
         """Shapely polygons of objects then red lights at one forecast map."""
-        if map_idx not in self._polygons:
-            objects = shapely.polygons(self.map_corners[map_idx]) if len(self.tokens) else np.zeros(0, object)
-            self._polygons[map_idx] = np.concatenate([objects, np.array(self.red_polygons, dtype=object)])
-        return self._polygons[map_idx]
+        return self.map_polygons[map_idx]
 
     def scoring_observation(self) -> Observation:
         """The forecast as a per-10 Hz-step `Observation` (52 steps) for the PDM scorer's NC and TTC."""
@@ -152,28 +197,31 @@ class ProposalGenerator:
         num = len(paths) * len(self.targets)
         self.path_of = np.repeat(np.arange(len(paths)), len(self.targets))
         self.policy_of = np.tile(np.arange(len(self.targets)), len(paths))
+        self.target_of = self.targets[self.policy_of]
         self.states = np.zeros((num, NUM_TRAJECTORY_STEPS + 1, 3))
         self.progress = np.zeros((num, NUM_TRAJECTORY_STEPS + 1))
         self.velocity = np.zeros((num, NUM_TRAJECTORY_STEPS + 1))
         self.leading = np.zeros((num, NUM_TRAJECTORY_STEPS + 1, 3))  # progress, velocity, rear length
-        self.corridors: dict[int, object] = {}
+        self.corridors: dict = {}  # path -> corridor polygon; ("objects" | "blocks", ...) -> per-map caches
         self.ignored = np.concatenate([observation.collided, np.zeros(len(observation.red_tokens), bool)])
+        # The lateral paths are offsets of one centerline: same number of poses, so they stack into tables.
+        self.progress_table = np.stack([p.progress for p in paths])
+        self.pose_table = np.stack([p.poses for p in paths])
 
     def generate(self) -> np.ndarray:
         """Unroll all proposals over the proposal horizon (the paths are independent, so they share each step)."""
         batches = [np.flatnonzero(self.path_of == path_idx) for path_idx in range(len(self.paths))]
         for batch in batches:
             self._initialize(batch)
-        everything = np.arange(len(self.path_of))
         for time_idx in range(1, NUM_PROPOSAL_STEPS + 1):
-            self._step(batches, everything, time_idx)
+            self._step(batches, slice(None), time_idx)
         return self.states[:, : NUM_PROPOSAL_STEPS + 1]
 
     def extend(self, proposal: int) -> np.ndarray:
         """Continue the chosen proposal's unroll alone to the trajectory horizon (5 s)."""
         batch = np.array([proposal])
         for time_idx in range(NUM_PROPOSAL_STEPS + 1, NUM_TRAJECTORY_STEPS + 1):
-            self._step([batch], batch, time_idx)
+            self._step([batch], slice(proposal, proposal + 1), time_idx)
         return self.states[proposal]
 
     def _initialize(self, batch: np.ndarray) -> None:
@@ -183,32 +231,38 @@ class ProposalGenerator:
         self.velocity[batch, 0] = self.world.ego_state[STATE_VX]
         self.states[batch, 0] = path.interpolate([progress])[0]
 
-    def _step(self, batches: list[np.ndarray], proposals: np.ndarray, time_idx: int) -> None:
-        for batch in batches:
-            self._update_leading(batch, time_idx)
+    def _step(self, batches: list[np.ndarray], proposals: slice, time_idx: int) -> None:
+        """One IDM step of the proposals (a slice: basic indexing, no copies) of `batches` (one per path)."""
+        if time_idx % LEADING_AGENT_UPDATE_RATE != 0:  # the leading agent is refreshed at even steps only
+            self.leading[proposals, time_idx] = self.leading[proposals, time_idx - 1]
+        else:
+            self._update_leading(batches, time_idx)
         lead = self.leading[proposals, time_idx]
         self.progress[proposals, time_idx], self.velocity[proposals, time_idx] = idm.idm_step(
             self.progress[proposals, time_idx - 1], self.velocity[proposals, time_idx - 1], lead[:, 0], lead[:, 1],
-            lead[:, 2], self.targets[self.policy_of[proposals]], STEP_S)
-        for batch in batches:
-            path = self.paths[self.path_of[batch[0]]]
-            self.states[batch, time_idx] = path.interpolate(self.progress[batch, time_idx])
+            lead[:, 2], self.target_of[proposals], STEP_S)
+        self.states[proposals, time_idx] = interpolate_on_paths(
+            self.progress[proposals, time_idx], self.path_of[proposals], self.progress_table, self.pose_table)
 
     def _corridor_objects(self, path_idx: int, first: int):
-        """For every forecast map: which (not ignored) objects intersect the path's corridor, and the arc length of
-        every object's centroid along the path; computed for all maps at once and cached per path."""
+        """For every forecast map: the (not ignored) objects intersecting the path's corridor and the arc lengths
+        of their centroids along the path, as per-map arrays; computed for all maps at once, cached per path."""
         key = ("objects", path_idx)
         if key not in self.corridors:
             corridor = self._corridor(path_idx, first)
-            maps = np.stack([self.obs.polygons(m) for m in range(self.obs.map_corners.shape[0])]) \
-                if len(self.ignored) else np.zeros((self.obs.map_corners.shape[0], 0), dtype=object)
+            maps = self.obs.map_polygons
+            shapely.prepare(corridor)
             inside = shapely.intersects(maps, corridor) & ~self.ignored[None] if maps.size else \
                 np.zeros(maps.shape, dtype=bool)
-            progress = np.zeros(maps.shape)
-            if inside.any():
-                progress[inside] = self.paths[path_idx].project(
-                    shapely.get_coordinates(shapely.centroid(maps[inside])))
-            self.corridors[key] = (inside, progress)
+            map_idx, hits = np.nonzero(inside)  # row-major: per map, ascending object index
+            progress = np.zeros(len(hits))
+            if len(hits):  # a static object has the same centroid on every map: project each point once
+                points, inverse = np.unique(shapely.get_coordinates(shapely.centroid(maps[inside])), axis=0,
+                                            return_inverse=True)
+                progress = self.paths[path_idx].project(points)[inverse.ravel()]
+            bounds = np.searchsorted(map_idx, np.arange(maps.shape[0] + 1)).tolist()
+            self.corridors[key] = ([hits[a:b] for a, b in zip(bounds, bounds[1:])],
+                                   [progress[a:b] for a, b in zip(bounds, bounds[1:])])
         return self.corridors[key]
 
     def _corridor(self, path_idx: int, first: int):
@@ -219,47 +273,79 @@ class ProposalGenerator:
             self.corridors[path_idx] = shapely.buffer(ahead, ego.WIDTH / 2.0, cap_style="square")
         return self.corridors[path_idx]
 
-    def _update_leading(self, batch: np.ndarray, time_idx: int) -> None:
-        if time_idx % LEADING_AGENT_UPDATE_RATE != 0:
-            self.leading[batch, time_idx] = self.leading[batch, time_idx - 1]
-            return
-        path_idx = self.path_of[batch[0]]
-        path = self.paths[path_idx]
-        map_idx = self.obs.step_map(time_idx)
-        polygons = self.obs.polygons(map_idx)
-        in_corridor, progress = self._corridor_objects(path_idx, batch[0])
-        hits = np.flatnonzero(in_corridor[map_idx])
-        object_progress = progress[map_idx, hits]
-        num_objects = len(self.obs.tokens)
-        current = self.progress[batch, time_idx - 1]
-        ahead = object_progress[None, :] > current[:, None]  # (proposals, hits)
-        if ahead.any():
-            poses = self.states[batch, time_idx - 1]
-            footprints = shapely.polygons(ego.footprint_coords(poses)[:, :4])
-            distances = shapely.distance(footprints[:, None], polygons[hits][None, :])
-        if ahead.any():
-            any_ahead = ahead.any(axis=1).tolist()
-            best = np.argmin(np.where(ahead, distances, np.inf), axis=1)  # first nearest, as np.argmin in NAVSIM
-            best_distance = distances[np.arange(len(batch)), best].tolist()
-            best, current = best.tolist(), current.tolist()
-        else:
-            any_ahead = [False] * len(batch)
-        leading = np.zeros(3)  # shared by the proposals of this path within this step, as in NAVSIM
-        for i, proposal in enumerate(batch):
-            if any_ahead[i]:
-                leading[0] = current[i] + best_distance[i]
-                if hits[best[i]] < num_objects:  # not a red light: the object's speed along the ego heading
-                    leading[1] = self._projected_velocity(hits[best[i]], self.states[proposal, time_idx - 1, 2])
+    def _leading_candidates(self, batches: list[np.ndarray], map_idx: int):
+        """Per forecast map: the paths with nothing in their corridor (batch, path length), and for the others
+        their proposals, corridor objects (with arc lengths) and the mask of which object is on whose path."""
+        idle, active = [], []
+        for batch in batches:
+            path_idx = self.path_of[batch[0]]
+            hits_by_map, progress_by_map = self._corridor_objects(path_idx, batch[0])
+            if len(hits_by_map[map_idx]):
+                active.append((batch, hits_by_map[map_idx], progress_by_map[map_idx]))
             else:
-                leading[0] = path.length
-                leading[2] = ego.LENGTH / 2.0
-            self.leading[proposal, time_idx] = leading
+                idle.append((batch, self.paths[path_idx].length))
+        if not active:
+            return idle, active, None, None, None, None
+        rows = np.concatenate([batch for batch, _, _ in active])
+        hits = np.concatenate([h for _, h, _ in active])
+        hit_progress = np.concatenate([p for _, _, p in active])
+        row_block = np.repeat(np.arange(len(active)), [len(batch) for batch, _, _ in active])
+        hit_block = np.repeat(np.arange(len(active)), [len(h) for _, h, _ in active])
+        return idle, active, rows, hits, hit_progress, row_block[:, None] == hit_block[None, :]
 
-    def _projected_velocity(self, index: int, ego_heading: float) -> float:
-        if not self.obs.is_agent[index]:
-            return 0.0
-        relative = wrap_angle(self.obs.unique_heading[index] - ego_heading)
-        return float(self.obs.unique_speed[index] * np.cos(relative))
+    def _update_leading(self, batches: list[np.ndarray], time_idx: int) -> None:
+        """The leading object of every proposal (arc length, speed along the ego heading, rear length).
+
+        The proposals of all paths are handled in one pass: a proposal considers the objects in its own path's
+        corridor (a block-diagonal mask), and the footprint-object distances are computed only for the pairs
+        with the object ahead; NAVSIM's per-path results, from fewer numpy and GEOS calls.
+        """
+        map_idx = self.obs.step_map(time_idx)
+        key = ("blocks", map_idx, len(batches[0]), int(batches[0][0]))
+        if key not in self.corridors:
+            self.corridors[key] = self._leading_candidates(batches, map_idx)
+        idle, active, rows, hits, hit_progress, same_path = self.corridors[key]
+        for batch, length in idle:  # nothing in the corridor: every proposal follows the path end
+            self.leading[batch, time_idx] = (length, 0.0, ego.LENGTH / 2.0)
+        if not active:
+            return
+        current = self.progress[rows, time_idx - 1]
+        ahead = same_path & (hit_progress[None, :] > current[:, None])
+        any_ahead = ahead.any(axis=1)
+        lead_distance = np.zeros(len(rows))
+        lead_speed = np.zeros(len(rows))  # the object's speed along the ego heading (0 if static)
+        sets_speed = np.zeros(len(rows), dtype=bool)  # a red light leaves the shared speed as it was
+        if any_ahead.any():
+            r, c = np.nonzero(ahead)
+            footprints = shapely.polygons(ego.footprint_coords(self.states[rows, time_idx - 1])[:, :4])
+            distances = np.full(ahead.shape, np.inf)
+            distances[r, c] = shapely.distance(footprints[r], self.obs.polygons(map_idx)[hits[c]])
+            best = np.argmin(distances, axis=1)  # first nearest, as np.argmin in NAVSIM
+            lead_distance = current + distances[np.arange(len(rows)), best]
+            obj = hits[best]
+            sets_speed = any_ahead & (obj < len(self.obs.tokens))
+            moving = sets_speed.copy()
+            moving[sets_speed] = self.obs.is_agent[obj[sets_speed]]
+            ego_heading = self.states[rows[moving], time_idx - 1, 2]
+            relative = wrap_angle(self.obs.unique_heading[obj[moving]] - ego_heading)
+            lead_speed[moving] = self.obs.unique_speed[obj[moving]] * np.cos(relative)
+        any_ahead, sets_speed = any_ahead.tolist(), sets_speed.tolist()
+        lead_distance, lead_speed = lead_distance.tolist(), lead_speed.tolist()
+        out, i = [], 0
+        for batch, _, _ in active:
+            leading = [0.0, 0.0, 0.0]  # shared by the proposals of this path within this step, as in NAVSIM
+            length = self.paths[self.path_of[batch[0]]].length
+            for _ in range(len(batch)):
+                if any_ahead[i]:
+                    leading[0] = lead_distance[i]
+                    if sets_speed[i]:
+                        leading[1] = lead_speed[i]
+                else:
+                    leading[0] = length
+                    leading[2] = ego.LENGTH / 2.0
+                out.append(list(leading))
+                i += 1
+        self.leading[rows, time_idx] = out
 
 
 def score_internal(world: PDMWorld, states: np.ndarray, obs: PlannerObservation, drivable_map, centerline,

@@ -97,3 +97,57 @@ def comfort_checks(states: np.ndarray, version: str = "v1.1", step_s: float = 0.
 def is_comfortable(states: np.ndarray, version: str = "v1.1") -> np.ndarray:
     """(B,) float 1/0: all six checks pass."""
     return comfort_checks(states, version).all(axis=-1).astype(np.float64)
+
+
+# Two-frame extended comfort (EC, NAVSIM v2; pdm_score.md §6.4): the simulated ego motion of a frame and of the
+# frame ~0.5 s earlier must agree where they overlap in absolute time. Thresholds on the RMS feature difference.
+EC_MAX_RMS_ACCELERATION = 0.7  # m/s^2
+EC_MAX_RMS_JERK = 0.5  # m/s^3
+EC_MAX_RMS_YAW_RATE = 0.1  # rad/s
+EC_MAX_RMS_YAW_ACCELERATION = 0.1  # rad/s^2
+EC_MAX_INTERVAL_S = 0.55
+
+
+def extended_comfort_features(states: np.ndarray, step_s: float = 0.1) -> np.ndarray:
+    """(B, T, 11) states -> (4, B, T): acceleration magnitude, jerk magnitude, yaw rate, yaw acceleration.
+
+    NAVSIM's `extract_features` with its defaults: the unshifted hypot(acc_x, acc_y) smoothed (SG p2, window 8),
+    its SG derivative (p2, window 15), and SG first/second derivatives of the unwrapped heading (both p2, window
+    5), each rounded to 8 decimals.
+    """
+    n_time = states.shape[1]
+    delta = float(np.diff(np.arange(n_time, dtype=np.float64) * step_s).mean())
+    acceleration = _smooth(np.hypot(states[..., STATE_AX], states[..., STATE_AY]), 8)
+    jerk = np.round(_derivative(acceleration, delta, 15), DECIMALS)
+    heading = phase_unwrap(states[..., STATE_HEADING])
+    yaw_rate = np.round(_derivative(heading, delta, 5), DECIMALS)
+    yaw_acceleration = np.round(_derivative(heading, delta, 5, polyorder=2, deriv=2), DECIMALS)
+    return np.stack([acceleration, jerk, yaw_rate, yaw_acceleration])
+
+
+def two_frame_extended_comfort(current: np.ndarray, previous: np.ndarray, interval_s: float,
+                               step_s: float = 0.1) -> np.ndarray:
+    """EC of (B, T, 11) simulated states of a frame and of the frame `interval_s` earlier -> (B,) float 1/0.
+
+    The overlap o = round(interval_s / step_s) aligns current[0 : T-o] with previous[o : T] (the same absolute
+    times; 36 states for 41 states at 0.1 s and 0.5 s apart); EC = 1 iff the RMS over time of every feature
+    difference is <= its threshold (SceneAggregator._compute_two_frame_comfort, ego_is_two_frame_extended_comfort).
+    NAVSIM asserts 0 < interval < 0.55 s; so does this (ValueError), and also that the overlap is a proper one.
+    """
+    current, previous = np.asarray(current, dtype=np.float64), np.asarray(previous, dtype=np.float64)
+    if current.ndim == 2:
+        return two_frame_extended_comfort(current[None], previous[None], interval_s, step_s)
+    if current.shape != previous.shape or current.ndim != 3:
+        raise ValueError(f"two-frame comfort needs two (B, T, 11) state arrays of one shape, got {current.shape} "
+                         f"and {previous.shape}")
+    if not 0.0 < interval_s < EC_MAX_INTERVAL_S:
+        raise ValueError(f"two-frame comfort needs frames 0 < dt < {EC_MAX_INTERVAL_S} s apart, got {interval_s} s")
+    overlap = round(interval_s / step_s)
+    if not 0 < overlap < current.shape[1] - 2:
+        raise ValueError(f"two-frame comfort: frames {interval_s} s apart give no usable overlap of "
+                         f"{current.shape[1]} states at {step_s} s")
+    diff = extended_comfort_features(current[:, :-overlap], step_s) - \
+        extended_comfort_features(previous[:, overlap:], step_s)
+    rms = np.sqrt(np.mean(diff ** 2, axis=-1))  # (4, B)
+    limits = np.array([EC_MAX_RMS_ACCELERATION, EC_MAX_RMS_JERK, EC_MAX_RMS_YAW_RATE, EC_MAX_RMS_YAW_ACCELERATION])
+    return np.all(rms <= limits[:, None], axis=0).astype(np.float64)

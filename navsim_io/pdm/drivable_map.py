@@ -40,9 +40,24 @@ class DrivableMap:
                 out[near, i] = shapely.contains_xy(geom, flat[near, 0], flat[near, 1])
         return out.reshape(points.shape[:-1] + (len(self.ids),))
 
+    def covered(self, points: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """(..., 2) points -> (...) bool: strictly inside at least one polygon where `mask` is True.
+
+        `contains(points, mask).any(-1)` without testing a point again once a polygon is found to contain it.
+        """
+        flat = points.reshape(-1, 2)
+        out = np.zeros(len(flat), dtype=bool)
+        for i in np.flatnonzero(mask):
+            x0, y0, x1, y1 = self.bounds[i]
+            near = np.flatnonzero(~out & (flat[:, 0] >= x0) & (flat[:, 0] <= x1) & (flat[:, 1] >= y0)
+                                  & (flat[:, 1] <= y1))
+            if len(near):
+                out[near] = shapely.contains_xy(self.geometries[i], flat[near, 0], flat[near, 1])
+        return out.reshape(points.shape[:-1])
+
     def in_intersection(self, points: np.ndarray) -> np.ndarray:
         """(..., 2) -> (...) bool: strictly inside some INTERSECTION polygon (nuPlan `is_in_layer`, 'within')."""
-        return self.contains(points, self.intersections).any(axis=-1)
+        return self.covered(points, self.intersections)
 
     def polygon(self, polygon_id: str):
         return self.geometries[self.index[polygon_id]]

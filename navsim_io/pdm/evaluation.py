@@ -7,6 +7,13 @@ failed token is NaN and left out of the average exactly as NAVSIM's `run_pdm_sco
 resumes where it stopped; `shard=(i, n)` evaluates every n-th token and `merge_shards` joins the shard outputs into
 the same CSV an unsharded run writes. Every output carries a stamp (metric version, git commit, package versions,
 resolved config) next to it.
+
+metric=v2 is NAVSIM's one-stage EPDMS (`run_pdm_score_one_stage.py`, pdm_score.md §6.6-6.7): the two-frame
+extended comfort (EC) compares the agent's simulated states of a frame with those of the frame ~0.5 s before it
+in the same log, so it can only be computed once every token is scored. The working CSV therefore keeps each
+row's single-frame result (EC NaN, score /14) plus its log name, start time and frame type, and the simulated
+states are kept per token next to it (`<stem>.states/`); the final CSV is derived from them by pairing frames
+(`adjacent_frames`) and injecting EC (`inject_two_frame_comfort`), after a whole run, a resume or a shard merge.
 """
 
 from __future__ import annotations
@@ -29,8 +36,9 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from navsim_io.pdm.comfort import EC_MAX_INTERVAL_S, two_frame_extended_comfort
 from navsim_io.pdm.metric_cache import MetricCache, cache_version
-from navsim_io.pdm.scorer import score_proposals
+from navsim_io.pdm.scorer import extended_score, score_and_simulate
 
 METRIC_COLUMNS = {
     "v1.1": ("no_at_fault_collisions", "drivable_area_compliance", "ego_progress",
@@ -45,6 +53,10 @@ SHORT_NAMES = {"no_at_fault_collisions": "NC", "drivable_area_compliance": "DAC"
                "traffic_light_compliance": "TLC", "lane_keeping": "LK", "history_comfort": "HC",
                "two_frame_extended_comfort": "EC", "score": "score"}
 STAMP_PACKAGES = ("demo-e2e", "numpy", "scipy", "shapely")
+# v2 rows also carry what NAVSIM's one-stage run pairs frames by (`infer_start_adjacent_mapping`).
+FRAME_COLUMNS = ("log_name", "start_time", "frame_type")
+EC_COLUMN = "two_frame_extended_comfort"
+STATES_KEY = "ego_simulated_states"  # the agent's simulated (41, 11) states, carried from scoring to the store
 
 
 class EvaluationError(RuntimeError):
@@ -83,18 +95,29 @@ def check_trajectory(trajectory: Any) -> np.ndarray:
 
 
 def failed_row(token: str, metric: str, reason: str) -> dict:
-    return {"token": token, "valid": False, **{c: math.nan for c in metric_columns(metric)}, "error": reason}
+    row = {"token": token, "valid": False, **{c: math.nan for c in metric_columns(metric)}, "error": reason}
+    if metric == "v2":
+        row.update(log_name="", start_time=math.nan, frame_type="")
+    return row
 
 
-def score_trajectory(world, trajectory, metric: str) -> dict:
-    """One valid row: the agent's trajectory scored against its world (PDM-Closed scored jointly by the scorer)."""
+def score_trajectory(world, trajectory, metric: str, log_name: str = "") -> dict:
+    """One valid row: the agent's trajectory scored against its world (PDM-Closed scored jointly by the scorer).
+
+    v2 rows also get the frame's log name, start time (s) and frame type, and the agent's simulated states under
+    STATES_KEY, which the two-frame extended comfort needs later.
+    """
     poses = check_trajectory(trajectory)
-    result = score_proposals(world, poses[None], metric=metric,
-                             interval_s=float(trajectory.trajectory_sampling.interval_length))[0]
+    results, states = score_and_simulate(world, poses[None], metric=metric,
+                                         interval_s=float(trajectory.trajectory_sampling.interval_length))
     row = {"token": world.token, "valid": True, "error": ""}
     for column in metric_columns(metric):
-        value = result.get(column, math.nan)
+        value = results[0].get(column, math.nan)
         row[column] = math.nan if value is None else float(value)
+    if metric == "v2":
+        row.update(log_name=log_name, start_time=world.timestamp_us * 1e-6,
+                   frame_type="ORIGINAL" if world.is_original else "SYNTHETIC")
+        row[STATES_KEY] = states[0]
     return row
 
 
@@ -118,6 +141,9 @@ def _parse_row(raw: dict, metric: str) -> dict:
     for column in metric_columns(metric):
         text = raw.get(column, "")
         row[column] = float(text) if text not in ("", None) else math.nan
+    if "start_time" in raw:  # a v2 working CSV
+        row.update(log_name=raw["log_name"], frame_type=raw["frame_type"],
+                   start_time=float(raw["start_time"]) if raw["start_time"] else math.nan)
     return row
 
 
@@ -127,7 +153,7 @@ class RowLog:
     def __init__(self, path: Path, metric: str) -> None:
         self.path = Path(path)
         self.metric = metric
-        self.header = ["token", "valid", *metric_columns(metric), "error"]
+        self.header = ["token", "valid", *metric_columns(metric), *(FRAME_COLUMNS if metric == "v2" else ()), "error"]
 
     def read(self) -> dict[str, dict]:
         """Finished rows by token; a line cut short by a kill is dropped (and the file rewritten without it)."""
@@ -168,6 +194,82 @@ class RowLog:
             csv.writer(fh).writerow([_format(row[c]) for c in self.header])
             fh.flush()
             os.fsync(fh.fileno())
+
+
+class StateStore:
+    """The agent's simulated states per token of a v2 run (`<dir>/<token>.npy`, written atomically).
+
+    Two-frame extended comfort pairs a frame with its predecessor only after both are scored, possibly in another
+    process, another shard or before an interruption, so the states must outlive the scoring process.
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    def _path(self, token: str) -> Path:
+        return self.root / f"{token}.npy"
+
+    def save(self, token: str, states: np.ndarray) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = self.root / f".{token}.npy.tmp"
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.asarray(states, dtype=np.float64), allow_pickle=False)
+        os.replace(tmp, self._path(token))
+
+    def __contains__(self, token: str) -> bool:
+        return self._path(token).is_file()
+
+    def load(self, token: str) -> np.ndarray | None:
+        """The token's states, or None if absent or unreadable (its EC is then NaN)."""
+        try:
+            return np.load(self._path(token), allow_pickle=False)
+        except (OSError, ValueError):
+            return None
+
+
+def adjacent_frames(rows: Sequence[dict]) -> dict[str, str]:
+    """now token -> previous token, as NAVSIM's `infer_start_adjacent_mapping`: per log, the valid ORIGINAL rows
+    sorted by start time, each paired with its predecessor when |dt| <= 0.55 s (the first frame of every
+    contiguous run has none, and neither has a frame after a failed one)."""
+    logs: dict[str, list[dict]] = {}
+    for row in rows:
+        if row["valid"] and row.get("frame_type") == "ORIGINAL":
+            logs.setdefault(row["log_name"], []).append(row)
+    mapping = {}
+    for frames in logs.values():
+        frames = sorted(frames, key=lambda r: r["start_time"])
+        for previous, current in zip(frames, frames[1:]):
+            if abs(current["start_time"] - previous["start_time"]) <= EC_MAX_INTERVAL_S:
+                mapping[current["token"]] = previous["token"]
+    return mapping
+
+
+def inject_two_frame_comfort(rows: Sequence[dict], load_states) -> list[dict]:
+    """The v2 rows with EC and the final score: NAVSIM's `create_scene_aggregators` + `compute_final_scores`.
+
+    A paired frame gets EC from its own and its predecessor's simulated states (`load_states(token)`) and the
+    score prod * (5EP + 5TTC + 2LK + 2HC + 2EC) / 16; an unpaired one keeps EC = NaN and the /14 score. EC is not
+    human-filtered. NAVSIM aborts the run on a pair with dt outside (0, 0.55) s (e.g. duplicated start times);
+    such a pair, or one whose states are missing, gets EC = NaN here. The input rows are not modified.
+    """
+    by_token = {r["token"]: r for r in rows}
+    mapping = adjacent_frames(rows)
+    out = []
+    for row in rows:
+        row = dict(row)
+        if row["valid"]:
+            row[EC_COLUMN] = math.nan
+            previous = mapping.get(row["token"])
+            if previous is not None:
+                interval = row["start_time"] - by_token[previous]["start_time"]
+                current_states, previous_states = load_states(row["token"]), load_states(previous)
+                if current_states is not None and previous_states is not None and \
+                        0.0 < interval < EC_MAX_INTERVAL_S:
+                    row[EC_COLUMN] = float(two_frame_extended_comfort(current_states, previous_states, interval)[0])
+            sub = {c: np.array([row[c]]) for c in metric_columns("v2")}
+            row["score"] = float(extended_score(sub, sub[EC_COLUMN])[0])
+        out.append(row)
+    return out
 
 
 def average_row(rows: Sequence[dict], metric: str) -> dict:
@@ -308,7 +410,7 @@ def score_token(cache: MetricCache, token: str, trajectory, metric: str) -> dict
     except Exception as exc:  # version mismatch, corrupt file: reported per token, the run goes on
         return failed_row(token, metric, _describe(exc))
     try:
-        return score_trajectory(world, trajectory, metric)
+        return score_trajectory(world, trajectory, metric, cache.log_name(token))
     except TrajectoryError as exc:
         return failed_row(token, metric, f"invalid trajectory: {exc}")
     except Exception as exc:
@@ -362,16 +464,22 @@ def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out
 
     todo_all = shard_tokens(tokens, shard)
     log = RowLog(out_dir / f"{stem}.rows.csv", metric)
+    store = StateStore(out_dir / f"{stem}.states") if metric == "v2" else None
     wanted = set(todo_all)
     done = {t: r for t, r in log.read().items() if t in wanted}
     if retry_failed:
         done = {t: r for t, r in done.items() if r["valid"]}
+    if store is not None:  # a scored v2 row is only complete with its simulated states
+        done = {t: r for t, r in done.items() if not r["valid"] or t in store}
     log.reset(done.values())
     resumed = len(done)
     todo = [t for t in todo_all if t not in done]
     rows = dict(done)
 
     def record(row: dict) -> None:
+        states = row.pop(STATES_KEY, None)
+        if states is not None:  # states first: a row in the working CSV implies its states on disk
+            store.save(row["token"], states)
         rows[row["token"]] = row
         log.append(row)
 
@@ -405,6 +513,8 @@ def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out
     seconds = time.perf_counter() - start
 
     final_rows = [rows[t] for t in todo_all]
+    if store is not None:
+        final_rows = inject_two_frame_comfort(final_rows, store.load)
     csv_path = out_dir / f"{stem}.csv"
     failures_path = out_dir / f"{stem}.failures.csv"
     avg = write_score_csv(csv_path, final_rows, metric)
@@ -472,20 +582,20 @@ def merge_shards(out_dir: str | Path, metric: str | None = None) -> EvaluationRe
     if metric is not None and metric != shard_metric:
         raise EvaluationError(f"{out_dir}: shards were scored with metric={shard_metric}, not {metric}")
     rows: dict[str, dict] = {}
+    shard_of: dict[str, str] = {}
     for index in range(count):
         stem = output_stem((index, count))
-        shard_rows, _ = read_score_csv(out_dir / f"{stem}.csv", shard_metric)
-        errors = {}
-        failures = out_dir / f"{stem}.failures.csv"
-        if failures.is_file():
-            with open(failures, newline="") as fh:
-                errors = {r["token"]: r["error"] for r in csv.DictReader(fh)}
-        for row in shard_rows:
-            if row["token"] in rows:
-                raise EvaluationError(f"token {row['token']} appears in more than one shard")
-            row["error"] = errors.get(row["token"], "")
-            rows[row["token"]] = row
+        # The working CSV: the shard's rows with their errors, and for v2 before EC, which pairs frames across
+        # shards (every n-th token: a frame's predecessor is in another shard).
+        for token, row in RowLog(out_dir / f"{stem}.rows.csv", shard_metric).read().items():
+            if token in rows:
+                raise EvaluationError(f"token {token} appears in more than one shard")
+            rows[token] = row
+            shard_of[token] = stem
     merged = list(rows.values())
+    if shard_metric == "v2":
+        stores = {stem: StateStore(out_dir / f"{stem}.states") for stem in set(shard_of.values())}
+        merged = inject_two_frame_comfort(merged, lambda token: stores[shard_of[token]].load(token))
     csv_path = out_dir / "pdm_score.csv"
     failures_path = out_dir / "pdm_score.failures.csv"
     stamp_path = out_dir / "pdm_score.json"

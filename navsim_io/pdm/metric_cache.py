@@ -299,6 +299,10 @@ class MetricCache:
     def __contains__(self, token: str) -> bool:
         return token in self.paths
 
+    def log_name(self, token: str) -> str:
+        """The log a cached token belongs to (its entry's folder); frames are paired per log for v2 EC."""
+        return self.paths[token].parent.name
+
     def load(self, token: str) -> PDMWorld:
         """The world of `token`; a missing token is a `KeyError` naming the cache directory."""
         if token not in self.paths:

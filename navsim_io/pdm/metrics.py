@@ -47,15 +47,16 @@ class EgoAreas:
 
 def ego_areas(states: np.ndarray, coords: np.ndarray, drivable_map: DrivableMap, route_lane_ids) -> EgoAreas:
     """NAVSIM's `_calculate_ego_area` flags plus the intersection tests of TTC, DDC (v2) and LK."""
-    inside = drivable_map.contains(coords)  # (P, T, 5, n_polygons)
-    corners = inside[:, :, :4]
-    lanes = corners[..., drivable_map.lanes]  # (P, T, 4, n_lanes)
+    # Each point is tested only against the polygons its flags need (the corners against every lane, the centre
+    # against route lanes and intersections), and only until one polygon of a layer group contains it.
+    corners, centre = coords[:, :, :4], coords[:, :, 4]
+    lanes = drivable_map.contains(corners, drivable_map.lanes)[..., drivable_map.lanes]  # (P, T, 4, n_lanes)
     lanes_hit = lanes.any(axis=2)
     multiple = (lanes_hit.sum(-1) > 1) & ~(lanes.all(axis=2).any(-1))
-    non_drivable = ~corners[..., drivable_map.drivable].any(-1).all(-1)
+    non_drivable = ~drivable_map.covered(corners, drivable_map.drivable).all(-1)
     route = np.array([lid in set(route_lane_ids) for lid in drivable_map.ids], dtype=bool) & drivable_map.lanes
-    oncoming = ~inside[:, :, 4][..., route].any(-1)
-    center_in_intersection = inside[:, :, 4][..., drivable_map.intersections].any(-1)
+    oncoming = ~drivable_map.covered(centre, route)
+    center_in_intersection = drivable_map.in_intersection(centre)
     rear_axle = drivable_map.in_intersection(states[..., :2])
     return EgoAreas(multiple, non_drivable, oncoming, center_in_intersection, rear_axle)
 

@@ -107,14 +107,30 @@ def multiplier(sub: dict, metric: str) -> np.ndarray:
     return prod
 
 
+EC_WEIGHT = 2.0  # two_frame_extended_comfort
+
+
 def weighted_score(sub: dict, metric: str) -> np.ndarray:
-    """Final score from sub-scores: v1.1 NC*DAC*(5EP+5TTC+2C)/12, v2 one-stage prod*(5EP+5TTC+2LK+2HC)/14."""
+    """Final score from sub-scores: v1.1 NC*DAC*(5EP+5TTC+2C)/12; v2 `extended_score` (EC from `sub` if present)."""
     if metric == "v1.1":
         weighted = (5 * sub["ego_progress"] + 5 * sub["time_to_collision_within_bound"] + 2 * sub["comfort"]) / 12
-    else:
-        weighted = (5 * sub["ego_progress"] + 5 * sub["time_to_collision_within_bound"]
-                    + 2 * sub["lane_keeping"] + 2 * sub["history_comfort"]) / 14
-    return multiplier(sub, metric) * weighted
+        return multiplier(sub, metric) * weighted
+    return extended_score(sub, sub.get("two_frame_extended_comfort"))
+
+
+def extended_score(sub: dict, two_frame_comfort=None) -> np.ndarray:
+    """v2 EPDMS: NC*DAC*DDC*TLC * (5EP + 5TTC + 2LK + 2HC + 2EC) / 16 (pdm_score.md §6.6, `compute_final_scores`).
+
+    Where EC is NaN or not given (a single frame, the first frame of a log) its weight is 0: denominator 14.
+    """
+    weighted = (5 * sub["ego_progress"] + 5 * sub["time_to_collision_within_bound"]
+                + 2 * sub["lane_keeping"] + 2 * sub["history_comfort"])
+    if two_frame_comfort is None:
+        return multiplier(sub, "v2") * (weighted / 14)
+    ec = np.asarray(two_frame_comfort, dtype=np.float64)
+    known = ~np.isnan(ec)
+    ec_weight = np.where(known, EC_WEIGHT, 0.0)
+    return multiplier(sub, "v2") * ((weighted + ec_weight * np.where(known, ec, 0.0)) / (14 + ec_weight))
 
 
 def _ego_progress(sub: dict, reference_masked, metric: str) -> np.ndarray:
@@ -162,6 +178,13 @@ def _human_sub_scores(world: PDMWorld, ctx: SceneContext) -> dict:
 
 def score_proposals(world: PDMWorld, proposals: np.ndarray, metric: str = "v1.1", interval_s: float = 0.5,
                     reference: np.ndarray | None = None) -> list[dict]:
+    """Score P proposals of one scene exactly as NAVSIM's `pdm_score` scores each of them (see
+    `score_and_simulate`, which also returns the simulated states)."""
+    return score_and_simulate(world, proposals, metric, interval_s, reference)[0]
+
+
+def score_and_simulate(world: PDMWorld, proposals: np.ndarray, metric: str = "v1.1", interval_s: float = 0.5,
+                       reference: np.ndarray | None = None) -> tuple[list[dict], np.ndarray]:
     """Score P proposals of one scene exactly as NAVSIM's `pdm_score` scores each of them.
 
     proposals: (P, N, 3) ego-local (x, y, heading) poses at t = interval_s * (1..N) (NAVSIM: N = 8, 0.5 s).
@@ -175,7 +198,10 @@ def score_proposals(world: PDMWorld, proposals: np.ndarray, metric: str = "v1.1"
     drivable_area_compliance, driving_direction_compliance, time_to_collision_within_bound, ego_progress, comfort,
     score; v2 adds traffic_light_compliance, lane_keeping, history_comfort and sets comfort = history_comfort) plus
     diagnostics (progress_raw_m, collision_time_s, ttc_infraction_time_s; v2 ORIGINAL scenes also
-    score_before_human_filter). Raises ValueError on an unknown metric, wrong shapes or non-finite poses.
+    score_before_human_filter). v2 rows are single-frame: two_frame_extended_comfort is None (not computed) and
+    the score divides by 14 (`navsim_io.pdm.evaluation` pairs consecutive frames and injects EC).
+    Also returns the (P, 41, 11) simulated states of the proposals (NAVSIM's `ego_simulated_states`, the input of
+    the two-frame extended comfort). Raises ValueError on an unknown metric, wrong shapes or non-finite poses.
     """
     if metric not in METRICS:
         raise ValueError(f"token {world.token}: metric must be one of {METRICS}, got {metric!r}")
@@ -189,14 +215,18 @@ def score_proposals(world: PDMWorld, proposals: np.ndarray, metric: str = "v1.1"
         # Simulate and score the reference in the same batch (its own scores do not depend on the batch).
         ref_poses = _validate_reference(world, reference) if reference is not None else \
             reference_global_poses(world, metric)
-        both = _sub_scores(world, ctx, rollout(world, np.concatenate([ref_poses[None], poses]), ctx))
+        run = rollout(world, np.concatenate([ref_poses[None], poses]), ctx)
+        both = _sub_scores(world, ctx, run)
         ref = {k: v[:1] for k, v in both.items()}
         sub = {k: v[1:] for k, v in both.items()}
+        states = run.states[1:]
         if reference is None:
             world.cache[ref_key] = ref
     else:
         ref = world.cache[ref_key]
-        sub = _sub_scores(world, ctx, rollout(world, poses, ctx))
+        run = rollout(world, poses, ctx)
+        sub = _sub_scores(world, ctx, run)
+        states = run.states
     sub["ego_progress"] = _ego_progress(sub, _reference_masked_progress(ref, metric), metric)
     sub["score"] = weighted_score(sub, metric)
     columns = V11_COLUMNS if metric == "v1.1" else V2_COLUMNS
@@ -209,14 +239,16 @@ def score_proposals(world: PDMWorld, proposals: np.ndarray, metric: str = "v1.1"
             sub["multiplicative_metrics_prod"] = multiplier(sub, metric)
             sub["score"] = weighted_score(sub, metric)
         sub["comfort"] = sub["history_comfort"]
-        columns = columns + ("comfort",)
+        sub["two_frame_extended_comfort"] = np.full(len(proposals), np.nan)
+        columns = columns + ("comfort", "two_frame_extended_comfort")
     keys = columns + ("score", "progress_raw_m", "collision_time_s", "ttc_infraction_time_s") + tuple(
         k for k in ("multiplicative_metrics_prod", "score_before_human_filter") if k in sub)
     rows = []
     for i in range(len(proposals)):
         row = {k: float(sub[k][i]) for k in keys}
         row["reference_progress_raw_m"] = float(ref["progress_raw_m"][0])
-        for k in ("collision_time_s", "ttc_infraction_time_s"):
-            row[k] = None if not np.isfinite(row[k]) else row[k]
+        for k in ("collision_time_s", "ttc_infraction_time_s", "two_frame_extended_comfort"):
+            if k in row and not np.isfinite(row[k]):
+                row[k] = None
         rows.append(row)
-    return rows
+    return rows, states
