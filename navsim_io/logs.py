@@ -106,6 +106,16 @@ def _real_vector_checker(length: int):
     return check
 
 
+def _quaternion_checker():
+    """ego2global_rotation: OpenScene writes a float64 ndarray (can_bus[3:7]); a reader also takes a list of 4
+    floats, which NAVSIM's `Quaternion(*q)` accepts too."""
+    as_array, as_list = _array_checker((4,), "f", "float64"), _real_vector_checker(4)
+
+    def check(v, strict):
+        return as_array(v, strict) if strict or isinstance(v, np.ndarray) else as_list(v, strict)
+    return check
+
+
 def _check_traffic_lights(v, strict):
     if not isinstance(v, (list, tuple)):
         return f"expected list of (lane_connector_id: int, is_red: bool), got {_describe(v)}"
@@ -163,8 +173,9 @@ def _check_anns(v, strict):
             return f"anns.{key}", problem
     n = v["gt_boxes"].shape[0]
     names = v["gt_names"]
-    text_ok = isinstance(names, np.ndarray) and (
-        names.dtype.kind == "U" or (not strict and names.dtype == object and all(isinstance(x, str) for x in names)))
+    # OpenScene writes np.array(names): a frame without boxes gets np.array([]), a float64 array of shape (0,)
+    text_ok = isinstance(names, np.ndarray) and (names.dtype.kind == "U" or (not strict and (
+        names.size == 0 or (names.dtype == object and all(isinstance(x, str) for x in names)))))
     if not text_ok or names.shape != (n,):
         return "anns.gt_names", f"expected str ndarray of shape ({n},), got {_describe(names)}"
     if v["gt_velocity_3d"].shape[0] != n:
@@ -195,7 +206,7 @@ _SCHEMA = {
     "lidar2ego_translation": _FLOAT3,
     "lidar2ego_rotation": _real_vector_checker(4),
     "ego2global_translation": _FLOAT3,
-    "ego2global_rotation": _array_checker((4,), "f", "float64"),
+    "ego2global_rotation": _quaternion_checker(),
     "ego_dynamic_state": _real_vector_checker(4),
     "traffic_lights": _check_traffic_lights,
     "driving_command": _array_checker((4,), "i", "int64"),
@@ -239,7 +250,7 @@ def validate_frame(frame, log_name: str, index: int, complete: bool = False) -> 
     if sorted(command.tolist()) != [0, 0, 0, 1]:
         raise LogFormatError(f"{where}: field 'driving_command' must be one-hot (left, straight, right, unknown), "
                              f"got {command.tolist()}")
-    quaternion = frame["ego2global_rotation"]
+    quaternion = np.asarray(frame["ego2global_rotation"], dtype=np.float64)
     if abs(float(quaternion @ quaternion) - 1.0) > 2e-3:
         raise LogFormatError(f"{where}: field 'ego2global_rotation' is not a unit quaternion [w, x, y, z]: "
                              f"{np.asarray(frame['ego2global_rotation']).tolist()}")
@@ -259,10 +270,14 @@ class _LogUnpickler(pickle.Unpickler):
     _NUMPY_NAMES = {"ndarray", "dtype", "_reconstruct", "scalar", "_frombuffer"}
     _BUILTINS = {"list", "dict", "tuple", "set", "frozenset", "int", "float", "complex", "str", "bytes",
                  "bytearray", "bool"}
+    # Real logs are numpy 1.x pickles (numpy.core.*); numpy >= 2 reaches those only through a deprecated shim
+    # that warns on every access and is slated for removal, so resolve them in numpy._core directly.
+    _NUMPY_RENAMES = ({"numpy.core.multiarray": "numpy._core.multiarray", "numpy.core.numeric": "numpy._core.numeric"}
+                      if int(np.__version__.split(".")[0]) >= 2 else {})
 
     def find_class(self, module, name):
         if module in self._NUMPY_MODULES and (name in self._NUMPY_NAMES or name.endswith("DType")):
-            return super().find_class(module, name)
+            return super().find_class(self._NUMPY_RENAMES.get(module, module), name)
         if module == "builtins" and name in self._BUILTINS:
             return super().find_class(module, name)
         if module == "collections" and name == "OrderedDict":
@@ -294,6 +309,8 @@ def read_log(path) -> list[dict]:
                                  "field 'token' duplicates an earlier frame's token")
         seen.add(frame["token"])
         anns = frame.get("anns")
+        if anns is not None and anns["gt_names"].dtype.kind != "U" and anns["gt_names"].size == 0:
+            anns["gt_names"] = np.zeros(0, dtype="<U1")
         if anns is not None and len(anns["gt_boxes"]):
             boxes = anns["gt_boxes"]
             boxes[:, 6] = wrap_angle(boxes[:, 6])
