@@ -8,45 +8,38 @@
   python tools/eval_navsim.py mode=submission agent=transfuser checkpoint=ckpt.pt submission.team_name=...
   python tools/eval_navsim.py scenario=tests/data/scenarios [metric=v2]   # one JSON line per scenario file
 
-The metric cache (one safe .npz per token, `<exp_root>/metric_cache/<split>_<metric>`) is built on first use;
-entries that exist with the current version are reused. Each run writes to its out= dir: pdm_score.csv (NAVSIM's
-columns and an `average` row that skips failed tokens), pdm_score.failures.csv (token, reason), pdm_score.json
-(metric version, git commit, package versions, resolved config, counts) and a working *.rows.csv that makes a
-rerun of the same command resume. Learned agents (agent=<e2e name> with checkpoint= and/or agent_config=) are built
-by e2e.agents; submissions refuse privileged agents. With no data paths given, the synthetic dataset is used
+The metric cache (one safe .npz per token, `<exp_root>/metric_cache/<dataset id>/<split>_<metric>`) is built on
+first use; entries that exist with the current version are reused, entries built from another dataset are refused.
+Each run writes to its out= dir: pdm_score.csv (NAVSIM's columns and an `average` row that skips failed tokens),
+pdm_score.failures.csv (token, reason), pdm_score.json (metric version, git commit, package versions, resolved
+config, counts) and a working *.rows.csv that makes a rerun of the same command resume. Learned agents
+(agent=<e2e name>) are built by e2e.agents: from checkpoint= alone (a tools/train_e2e.py checkpoint holds its
+config), or from agent_config= (configs/<agent>.yaml or a run's config.yaml) with checkpoint= weights (e.g. a NAVSIM
+.ckpt); submissions refuse privileged agents. With no data paths given, the synthetic dataset is used
 (generated on first use).
 """
 
 from __future__ import annotations
 
 import json
-import sys
-import traceback
 from pathlib import Path
 
 from navsim_io.agents_basic import AGENT_FACTORIES, build_agent
 from navsim_io.config import ConfigError, dump_config, parse_tool_args, read_yaml
+from navsim_io.pipeline import (SPLIT_DEFAULTS, merged_sensor_config, open_split, prepare_cache,  # noqa: F401
+                                resolve_paths, run_command, ensure_synthetic_dataset)  # (tools/bench_pdm.py imports it from here)
 
 DEFAULTS = {
     "mode": "eval",  # eval | cache | merge | submission
     "agent": "constant_velocity",  # a name or a list of names: constant_velocity | human | pdm_closed | registered
-    "checkpoint": None,  # learned agent checkpoint (the agent is built by e2e.agents.build_agent)
-    "agent_config": None,  # YAML of a learned agent (configs/<agent>.yaml)
-    "split": "navtest",
-    "metric": "v1.1",  # v1.1 | v2
-    "workers": 1,
+    "checkpoint": None,  # learned agent checkpoint (tools/train_e2e.py's hold their config: agent_config optional)
+    "agent_config": None,  # YAML of a learned agent (configs/<agent>.yaml, or a run's saved config.yaml)
+    **SPLIT_DEFAULTS,  # split, metric (v1.1 | v2), workers, paths, metric_cache (default
+    # <exp_root>/metric_cache/<dataset id>/<split>_<metric>), force_cache, max_scenes, progress
     "shard": None,
     "out": None,  # experiment dir; default <exp_root>/eval/<split>_<metric>/<agent>
     "scenario": None,  # a scenario JSON file or a directory of them: print one JSON line per scenario
-    "data_root": None,
-    "maps_root": None,
-    "exp_root": None,
-    "splits_dir": None,
-    "metric_cache": None,  # default <exp_root>/metric_cache/<split>_<metric> (PDM-Closed differs per metric)
-    "force_cache": False,  # rebuild every metric-cache entry of the split
     "retry_failed": False,  # on resume, redo tokens that failed before
-    "max_scenes": None,
-    "progress": True,
     "submission": {"path": None, "team_name": "", "authors": [], "email": "", "institution": "", "country": ""},
 }
 
@@ -84,88 +77,30 @@ def _jsonable(value):
 
 
 def make_agent(name: str, checkpoint: str | None, agent_config: str | None = None):
-    """A torch-free baseline by name, else a learned agent built by e2e (from its config and checkpoint)."""
+    """A torch-free baseline by name, else a learned agent of e2e: from `agent_config` (an agent YAML or a saved
+    config.yaml) with `checkpoint`'s weights, or, with a checkpoint alone, from the config saved in it."""
     if name in AGENT_FACTORIES and checkpoint is None and agent_config is None:
         return build_agent(name)
     try:
-        from e2e.agents import build_agent as build_learned_agent
+        from e2e.agents import agent_section, build_agent as build_learned_agent
+        from e2e.training import agent_from_checkpoint
     except ImportError as exc:
         raise ConfigError(f"agent '{name}' is not a baseline ({', '.join(sorted(AGENT_FACTORIES))}) and the "
                           f"learned agents of e2e cannot be imported: {exc}") from None
-    config = read_yaml(agent_config) if agent_config else {}
-    if checkpoint is not None:
-        config["checkpoint_path"] = str(checkpoint)
     try:
+        if agent_config is None and checkpoint is not None:
+            agent = agent_from_checkpoint(checkpoint)
+            if agent.name() != name:
+                raise ConfigError(f"checkpoint {checkpoint} holds agent '{agent.name()}', not agent={name}")
+            return agent
+        config = agent_section(read_yaml(agent_config), agent_config) if agent_config else {}
+        if checkpoint is not None:
+            config["checkpoint_path"] = str(checkpoint)
         return build_learned_agent(name, config)
-    except KeyError as exc:
-        raise ConfigError(str(exc.args[0])) from None
-
-
-def resolve_paths(cfg: dict):
-    from navsim_io.paths import DatasetPaths
-
-    paths = DatasetPaths.resolve(cfg["split"], data_root=cfg["data_root"], maps_root=cfg["maps_root"],
-                                 exp_root=cfg["exp_root"], splits_dir=cfg["splits_dir"])
-    if paths.uses_default_data:
-        ensure_synthetic_dataset(paths.data_root)
-    return paths
-
-
-def ensure_synthetic_dataset(root: Path) -> None:
-    """The one hook to the synthetic world: generate the default dataset the first time a command needs it.
-
-    A dataset already at `root` (whatever preset made it) is used as it is, never regenerated.
-    """
-    if (root / "navsim_logs").is_dir():
-        return
-    try:
-        from navsim_io.synthetic import ensure_dataset
-    except ImportError as exc:
-        raise ConfigError(f"no dataset at {root} and the synthetic generator is unavailable ({exc}); "
-                          f"pass data_root= or set OPENSCENE_DATA_ROOT") from None
-    ensure_dataset(root, "default")
-
-
-def open_split(cfg: dict, paths, sensor_config=None):
-    """The split's LoaderSpec (re-openable in worker processes) and its tokens."""
-    from dataclasses import replace
-
-    from navsim_io.pdm.cache_builder import LoaderSpec
-    from navsim_io.splits import read_split
-
-    data_split, scene_filter = read_split(paths.splits_dir, cfg["split"])
-    if cfg["max_scenes"] is not None:
-        scene_filter = replace(scene_filter, max_scenes=int(cfg["max_scenes"]))
-    spec = LoaderSpec(paths.data_root / "navsim_logs" / data_split, paths.data_root / "sensor_blobs" / data_split,
-                      scene_filter, paths.maps_root)
-    loader = spec.open(sensor_config)
-    if not loader.tokens:
-        raise ConfigError(f"split '{cfg['split']}' has no scenes in {spec.data_path} (wrong data_root or split?)")
-    return spec, loader
-
-
-def cache_root(cfg: dict, paths) -> Path:
-    return Path(cfg["metric_cache"] or paths.exp_root / "metric_cache" / f"{cfg['split']}_{cfg['metric']}")
-
-
-def rebuild_command(cfg: dict, root: Path) -> str:
-    parts = ["python tools/eval_navsim.py mode=cache", f"split={cfg['split']}", f"metric={cfg['metric']}",
-             f"metric_cache={root}", "force_cache=true"]
-    parts += [f"{k}={cfg[k]}" for k in ("data_root", "maps_root", "splits_dir") if cfg[k] is not None]
-    return " ".join(parts)
-
-
-def prepare_cache(cfg: dict, paths, spec, loader):
-    """Open the split's metric cache, building entries that are absent or stale (reused otherwise)."""
-    from navsim_io.pdm.cache_builder import build_metric_cache
-    from navsim_io.pdm.metric_cache import MetricCache
-
-    root = cache_root(cfg, paths)
-    cache = MetricCache(root, rebuild_hint=rebuild_command(cfg, root), metric=cfg["metric"])
-    report = build_metric_cache(spec, cache, loader.tokens, workers=int(cfg["workers"]),
-                                force=bool(cfg["force_cache"]), progress=bool(cfg["progress"]), loader=loader)
-    print(f"metric cache {root}: {report.summary()}", flush=True)
-    return cache, report
+    except (KeyError, ValueError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(str(exc.args[0]) if exc.args else repr(exc)) from None
 
 
 def agent_names(cfg: dict) -> list[str]:
@@ -186,7 +121,7 @@ def run_eval(cfg: dict) -> int:
     paths = resolve_paths(cfg)
     names = agent_names(cfg)
     agents = [make_agent(n, cfg["checkpoint"], cfg["agent_config"]) for n in names]
-    spec, loader = open_split(cfg, paths, _merged_sensor_config(agents))
+    spec, loader = open_split(cfg, paths, merged_sensor_config(a.get_sensor_config() for a in agents))
     shard = tuple(cfg["shard"]) if cfg["shard"] else None
     cache, _ = prepare_cache(cfg, paths, spec, loader)
     results = {}
@@ -203,21 +138,6 @@ def run_eval(cfg: dict) -> int:
         print(f"shard {shard[0]}/{shard[1]} done; after all shards: python tools/eval_navsim.py mode=merge "
               f"out={target.parent if len(agents) > 1 else target}")
     return 0
-
-
-def _merged_sensor_config(agents):
-    """One loader serves every agent: it loads the union of the sensors (and frames) they ask for."""
-    import dataclasses
-
-    configs = [a.get_sensor_config() for a in agents]
-    merged = {}
-    for f in dataclasses.fields(configs[0]):
-        values = [getattr(c, f.name) for c in configs]
-        if any(v is True for v in values):
-            merged[f.name] = True
-        else:
-            merged[f.name] = sorted({i for v in values if not isinstance(v, bool) for i in v}) or False
-    return type(configs[0])(**merged)
 
 
 def run_merge(cfg: dict) -> int:
@@ -275,27 +195,20 @@ def run_submission(cfg: dict) -> int:
 MODES = {"eval": run_eval, "cache": run_cache, "merge": run_merge, "submission": run_submission}
 
 
+def run(argv: list[str] | None) -> int:
+    cfg = parse_tool_args(argv, DEFAULTS, __doc__)
+    if cfg["metric"] not in ("v1.1", "v2"):
+        raise ConfigError(f"metric must be v1.1 or v2, got {cfg['metric']!r}")
+    if cfg["scenario"] is not None:
+        return run_scenarios(cfg["scenario"], cfg["metric"])
+    if cfg["mode"] not in MODES:
+        raise ConfigError(f"mode must be one of {', '.join(MODES)}, got {cfg['mode']!r}")
+    print("resolved config:\n" + dump_config(cfg), flush=True)
+    return MODES[cfg["mode"]](cfg)
+
+
 def main(argv: list[str] | None = None) -> int:
-    try:
-        cfg = parse_tool_args(argv, DEFAULTS, __doc__)
-        if cfg["metric"] not in ("v1.1", "v2"):
-            raise ConfigError(f"metric must be v1.1 or v2, got {cfg['metric']!r}")
-        if cfg["scenario"] is not None:
-            return run_scenarios(cfg["scenario"], cfg["metric"])
-        if cfg["mode"] not in MODES:
-            raise ConfigError(f"mode must be one of {', '.join(MODES)}, got {cfg['mode']!r}")
-        print("resolved config:\n" + dump_config(cfg), flush=True)
-        return MODES[cfg["mode"]](cfg)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: rerun the same command to resume", file=sys.stderr)
-        return 130
-    except Exception as exc:  # a clear one-line reason, the traceback for bug reports
-        traceback.print_exc()
-        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+    return run_command(lambda: run(argv))
 
 
 if __name__ == "__main__":

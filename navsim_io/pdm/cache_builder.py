@@ -367,7 +367,7 @@ class BuildReport:
 _WORKER_LOADER: dict = {}
 
 
-def _build_chunk(spec: LoaderSpec, cache_root: str, metric: str, log_name: str,
+def _build_chunk(spec: LoaderSpec, cache_root: str, metric: str, dataset: str | None, log_name: str,
                  tokens: list[str]) -> list[tuple[str, str]]:
     """Build the entries of some tokens of one log; returns (token, error or '') per token."""
     if _WORKER_LOADER.get("log") != log_name:
@@ -379,7 +379,7 @@ def _build_chunk(spec: LoaderSpec, cache_root: str, metric: str, log_name: str,
     for token in tokens:
         try:
             world = build_world(loader.get_scene_from_token(token), metric=metric)
-            save_world(cache.path_for(log_name, token), world, log_name, metric)
+            save_world(cache.path_for(log_name, token), world, log_name, metric, dataset)
             results.append((token, ""))
         except Exception as exc:  # one bad scene must not stop the build; the reason is kept for the evaluator
             results.append((token, f"{type(exc).__name__}: {exc}".replace("\n", " ")))
@@ -391,7 +391,8 @@ def build_metric_cache(spec: LoaderSpec, cache: MetricCache, tokens: list[str] |
                        loader: SceneLoader | None = None) -> BuildReport:
     """Build the entries of `tokens` (default: the split's) that are absent or stale; `force` rebuilds all.
 
-    The entries are for `cache.metric` (v1.1 when unset). `loader`: the split's loader if already open.
+    The entries are for `cache.metric` (v1.1 when unset) and stamped with `cache.dataset`; without `force`, an
+    entry of another dataset raises `MetricCacheDatasetError`. `loader`: the split's loader if already open.
     """
     from tqdm import tqdm
 
@@ -409,7 +410,7 @@ def build_metric_cache(spec: LoaderSpec, cache: MetricCache, tokens: list[str] |
     total = sum(len(c) for _, c in chunks)
     bar = tqdm(total=total, desc="metric cache", unit="scene", disable=not progress or total == 0)
     metric = cache.metric or "v1.1"
-    args = [(spec, str(cache.root), metric, log, chunk) for log, chunk in chunks]
+    args = [(spec, str(cache.root), metric, cache.dataset, log, chunk) for log, chunk in chunks]
     try:
         if workers > 1 and len(args) > 1:
             with ProcessPoolExecutor(workers, mp_context=process_pool_context()) as pool:
@@ -425,7 +426,7 @@ def build_metric_cache(spec: LoaderSpec, cache: MetricCache, tokens: list[str] |
     cache.record_build_failures(report.failed, wanted)
     report.seconds = time.perf_counter() - start_time
     cache.refresh()
-    cache.write_info({"metric": metric, "data_path": str(spec.data_path), "maps_root": str(spec.maps_root),
+    cache.write_info({"metric": metric, "dataset": cache.dataset, "data_path": str(spec.data_path), "maps_root": str(spec.maps_root),
                       "entries": len(cache.tokens),
                       "last_build": {"built": report.built, "reused": report.reused,
                                      "failed": len(report.failed), "seconds": round(report.seconds, 2)}})

@@ -333,9 +333,10 @@ def git_commit(repo_dir: str | Path | None = None) -> str:
         return "unknown"
 
 
-def package_versions() -> dict:
+def package_versions(extra: Sequence[str] = ()) -> dict:
+    """Python and the installed versions of STAMP_PACKAGES (+ `extra`), read from package metadata."""
     versions = {"python": platform.python_version()}
-    for name in STAMP_PACKAGES:
+    for name in (*STAMP_PACKAGES, *extra):
         try:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
@@ -392,8 +393,9 @@ def process_pool_context():
 _WORKER: dict = {}
 
 
-def _init_worker(cache_root: str, rebuild_hint: str, cache_metric: str | None, metric: str) -> None:
-    _WORKER["cache"] = MetricCache(cache_root, rebuild_hint, cache_metric)
+def _init_worker(cache_root: str, rebuild_hint: str, cache_metric: str | None, cache_dataset: str | None,
+                 metric: str) -> None:
+    _WORKER["cache"] = MetricCache(cache_root, rebuild_hint, cache_metric, cache_dataset)
     _WORKER["metric"] = metric
 
 
@@ -487,7 +489,7 @@ def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out
     start = time.perf_counter()
     agent.initialize()
     pool = ProcessPoolExecutor(workers, mp_context=process_pool_context(), initializer=_init_worker,
-                               initargs=(str(cache.root), cache.rebuild_hint, cache.metric, metric)) \
+                               initargs=(str(cache.root), cache.rebuild_hint, cache.metric, cache.dataset, metric)) \
         if workers > 1 else None
     pending: dict[Future, str] = {}
     try:

@@ -47,6 +47,11 @@ class MetricCacheVersionError(MetricCacheError):
     """A cache written by a different version of the code: it must be rebuilt, never silently reused."""
 
 
+class MetricCacheDatasetError(MetricCacheError):
+    """An entry built from another dataset (same token name, different scene): never reused, never silently
+    overwritten (the cache folder is shared by mistake); rebuild it explicitly."""
+
+
 def _content_fields(cls: type) -> list[dataclasses.Field]:
     """The fields that make up a dataclass's content: constructor fields that take part in equality.
 
@@ -205,17 +210,19 @@ def _hashable(key: Any) -> Any:
 # Files
 
 
-def save_world(path: str | Path, world: PDMWorld, log_name: str = "", metric: str = "v1.1") -> Path:
+def save_world(path: str | Path, world: PDMWorld, log_name: str = "", metric: str = "v1.1",
+               dataset: str | None = None) -> Path:
     """Write one world atomically (temp file + rename), so an interrupted build never leaves a half file.
 
     `metric` records which PDM-Closed the reference came from: NAVSIM's v1.1 and v2 caches differ (the planner
-    selects its proposal with that version's scorer), so a cache serves one metric.
+    selects its proposal with that version's scorer), so a cache serves one metric. `dataset` records the dataset
+    id (navsim_io.pipeline.dataset_id) the scene came from, checked on load.
     """
     path = Path(path)
     encoder = _Encoder()
     tree = encoder.encode(world)
-    meta = {"version": cache_version(), "metric": metric, "token": world.token, "log_name": log_name,
-            "world": tree}
+    meta = {"version": cache_version(), "metric": metric, "dataset": dataset, "token": world.token,
+            "log_name": log_name, "world": tree}
     arrays = {META_KEY: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), BLOB_KEY: encoder.blob()}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -246,12 +253,25 @@ def read_meta(path: str | Path) -> dict:
     return _read(Path(path), with_blob=False)[0]
 
 
-def load_world(path: str | Path, rebuild_hint: str = "", metric: str | None = None) -> PDMWorld:
-    """Read one world; a version (or metric) mismatch raises `MetricCacheVersionError` with the fix."""
+def check_dataset(path: Path, meta: dict, dataset: str | None, rebuild_hint: str = "") -> None:
+    """Raise `MetricCacheDatasetError` if the entry was built from a dataset other than `dataset` (None: any)."""
+    if dataset is not None and meta.get("dataset") != dataset:
+        hint = rebuild_hint or "rebuild the metric cache with force_cache=true"
+        raise MetricCacheDatasetError(
+            f"metric cache file {path} (token {meta.get('token')}) was built from dataset {meta.get('dataset')}, "
+            f"not {dataset}: token names repeat across datasets, the scenes do not. Use this dataset's own cache "
+            f"(leave metric_cache= unset) or rebuild this one: {hint}")
+
+
+def load_world(path: str | Path, rebuild_hint: str = "", metric: str | None = None,
+               dataset: str | None = None) -> PDMWorld:
+    """Read one world; a version (or metric) mismatch raises `MetricCacheVersionError` with the fix, an entry of
+    another dataset `MetricCacheDatasetError`."""
     path = Path(path)
     meta, blob = _read(path, with_blob=True)
     expected = cache_version()
     hint = rebuild_hint or "rebuild the metric cache with force_cache=true"
+    check_dataset(path, meta, dataset, rebuild_hint)
     if meta.get("version") != expected:
         raise MetricCacheVersionError(
             f"metric cache file {path} (token {meta.get('token')}) has version {meta.get('version')}, but this code "
@@ -271,12 +291,14 @@ def load_world(path: str | Path, rebuild_hint: str = "", metric: str | None = No
 
 
 class MetricCache:
-    """A cache directory: token -> file lookup, version checks and the cache's own info stamp."""
+    """A cache directory: token -> file lookup, version, metric and dataset checks and the cache's info stamp."""
 
-    def __init__(self, root: str | Path, rebuild_hint: str = "", metric: str | None = None) -> None:
+    def __init__(self, root: str | Path, rebuild_hint: str = "", metric: str | None = None,
+                 dataset: str | None = None) -> None:
         self.root = Path(root)
         self.rebuild_hint = rebuild_hint
         self.metric = metric  # None: accept entries of any metric
+        self.dataset = dataset  # None: accept entries of any dataset
         self._paths: dict[str, Path] | None = None
 
     def path_for(self, log_name: str, token: str) -> Path:
@@ -311,16 +333,21 @@ class MetricCache:
                 raise KeyError(f"token {token} is not in the metric cache {self.root}: its build failed ({cause})")
             raise KeyError(f"token {token} is not in the metric cache {self.root}; build it first "
                            f"({self.rebuild_hint or 'see tools/eval_navsim.py --help'})")
-        return load_world(self.paths[token], self.rebuild_hint, self.metric)
+        return load_world(self.paths[token], self.rebuild_hint, self.metric, self.dataset)
 
     def is_current(self, token: str) -> bool:
-        """True if the entry exists, is readable and has this code's version and metric (a build may skip it)."""
+        """True if the entry exists, is readable and has this code's version and metric (a build may skip it).
+
+        An entry of another dataset raises `MetricCacheDatasetError`: it is not stale but foreign, and replacing
+        it silently would break the other dataset's evaluations (force a rebuild to replace it).
+        """
         if token not in self.paths:
             return False
         try:
             meta = read_meta(self.paths[token])
         except MetricCacheError:
             return False
+        check_dataset(self.paths[token], meta, self.dataset, self.rebuild_hint)
         return meta.get("version") == cache_version() and (self.metric is None or meta.get("metric") == self.metric)
 
     def info(self) -> dict:

@@ -1,0 +1,45 @@
+# DeMo-E2E++, the embedded default of `python tools/train_e2e.py`: the paper's architecture at CPU sizes, so that
+# training on the synthetic navtrain scenes fits in about 10 minutes on 2 CPU cores
+# (tools/bench_planner.py measures the step time). The paper setting is configs/demo_e2e.yaml.
+base: demo_e2e.yaml
+lr: 1.0e-3
+weight_decay: 1.0e-4
+
+encoder:
+  backbone_channels: [16, 32, 64, 128]   # narrow ResNets, one block per stage
+  backbone_stem_width: 16
+  backbone_depths: [1, 1, 1, 1]
+  camera_width: 256
+  camera_height: 64
+  pixels_per_meter: 2.0    # 128 x 128 LiDAR raster -> 4 x 4 BEV tokens, 32 x 32 FPN map
+  n_head: 2
+  d_model: 64
+  tf_d_ffn: 128
+  tf_num_layers: 2
+  tf_num_head: 4
+  bev_features_channels: 32
+  bev_pixel_width: 64      # the BEV semantic target at 1 m per pixel
+  bev_pixel_height: 32
+  bev_pixel_size: 1.0
+
+planner:
+  d_model: 64
+  num_modes: 8
+  num_heads: 4
+  ffn_dim: 128
+  dropout: 0.0
+  state_cross_layers: 1
+  state_mamba_layers: 1
+  mode_cross_layers: 1
+  mode_self_layers: 1
+  hybrid_layers: 2
+  deform_heads: 4
+  deform_points: 4
+  bev_channels: 32
+
+train:
+  epochs: 10               # measured: ~50 s/epoch on the 864 synthetic navtrain scenes (2 shared cores); 4 epochs
+                           # left the mode scores untrained (PDMS 42.8 -> 49.1 with 10 on synthetic navtest)
+  batch_size: 16
+  lr_schedule: cosine
+  warmup_epochs: 0.25

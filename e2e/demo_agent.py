@@ -1,0 +1,118 @@
+"""DeMoE2EAgent: the TransFuser encoder (perception) + the DeMo-E2E++ decoupled planner, registered as "demo_e2e".
+
+Config (the agent YAML, see configs/demo_e2e.yaml): ``agent``, ``checkpoint_path``, ``encoder`` (TransFuser keys,
+e2e.encoder.TRANSFUSER_DEFAULTS), ``planner`` (e2e.planner.PLANNER_DEFAULTS), ``loss`` (``bev_weight``,
+``agent_weight`` and e2e.mode_losses.LOSS_DEFAULTS), ``lr``, ``weight_decay``.  Loss (DESIGN.md §4.2):
+L = w_bev L_bev + w_agent L_agent + w_ts L_ts + w_m L_m + w_final L_final, with TransFuser's BEV cross-entropy and
+Hungarian-matched agent terms (L_agent = BCE + box L1) and the planner's winner-take-all terms.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from e2e.agents import AbstractAgent, register_agent
+from e2e.encoder import TransfuserEncoder, transfuser_config
+from e2e.features import (AbstractFeatureBuilder, AbstractTargetBuilder, TransfuserFeatureBuilder,
+                          TransfuserTargetBuilder)
+from e2e.losses import agent_detection_loss, bev_semantic_loss
+from e2e.mode_losses import planner_loss, resolve_loss_config
+from e2e.planner import DeMoPlanner, resolve_planner_config
+from e2e.training import load_weights
+from navsim_io.scene import SensorConfig, TrajectorySampling
+
+# "train" is the training tool's section of the same YAML (tools/train_e2e.py pops it); accepted here so that the
+# YAML also works as an agent config elsewhere (tools/eval_navsim.py agent_config=...), and not used.
+AGENT_KEYS = ("agent", "checkpoint_path", "encoder", "planner", "loss", "lr", "weight_decay", "train")
+PERCEPTION_LOSS_DEFAULTS = {"bev_weight": 1.0, "agent_weight": 1.0}
+OPTIMIZER_DEFAULTS = {"lr": 1e-4, "weight_decay": 1e-4}
+
+
+class DeMoE2EAgent(AbstractAgent):
+    """TransFuser encoder + DeMoPlanner; forward returns the planner's outputs (``trajectory`` = best mode) and
+    the encoder's perception outputs (``agent_states``, ``agent_labels``, ``bev_semantic_map``)."""
+
+    def __init__(self, config: dict | None = None):
+        config = dict(config or {})
+        unknown = sorted(set(config) - set(AGENT_KEYS))
+        if unknown:
+            raise KeyError(f"unknown demo_e2e config key(s) {unknown} (known: {list(AGENT_KEYS)})")
+        self._checkpoint_path = config.get("checkpoint_path")
+        encoder_cfg = transfuser_config(config.get("encoder"))
+        planner_cfg = resolve_planner_config(config.get("planner"))
+        loss_cfg = dict(config.get("loss") or {})
+        perception_weights = {k: loss_cfg.pop(k, v) for k, v in PERCEPTION_LOSS_DEFAULTS.items()}
+        loss_cfg = {**resolve_loss_config(loss_cfg), **perception_weights}
+        for key, enc_key in (("d_model", "d_model"), ("num_poses", "num_poses"),
+                             ("bev_channels", "bev_features_channels")):
+            if planner_cfg[key] != encoder_cfg[enc_key]:
+                raise ValueError(f"demo_e2e config: planner.{key} = {planner_cfg[key]} must equal "
+                                 f"encoder.{enc_key} = {encoder_cfg[enc_key]}")
+        radius = max(abs(encoder_cfg[k]) for k in ("lidar_min_x", "lidar_max_x", "lidar_min_y", "lidar_max_y"))
+        if planner_cfg["bev_range"] != radius:
+            raise ValueError(f"demo_e2e config: planner.bev_range = {planner_cfg['bev_range']} must equal the "
+                             f"encoder's LiDAR range {radius}")
+        self._config = {"agent": "demo_e2e", "checkpoint_path": self._checkpoint_path, "encoder": encoder_cfg,
+                        "planner": planner_cfg, "loss": loss_cfg,
+                        **{k: config.get(k, v) for k, v in OPTIMIZER_DEFAULTS.items()}}
+        super().__init__(TrajectorySampling(num_poses=encoder_cfg["num_poses"], interval_length=0.5))
+        # Same attribute name as TransfuserAgent, so NAVSIM / our TransFuser weights load into the encoder.
+        self._transfuser_model = TransfuserEncoder(encoder_cfg)
+        # TransFuser's own single-trajectory head is not used by DeMo: frozen, so neither AdamW nor DDP sees it.
+        self._transfuser_model._trajectory_head.requires_grad_(False)
+        self._planner = DeMoPlanner(planner_cfg)
+
+    @property
+    def config(self) -> dict:
+        return self._config
+
+    def name(self) -> str:
+        return "demo_e2e"
+
+    def initialize(self) -> None:
+        if self._checkpoint_path:
+            load_weights(self, self._checkpoint_path, strict=True)
+
+    def get_sensor_config(self) -> SensorConfig:
+        current = [3]  # as TransFuser: the three front cameras (+ LiDAR unless latent) of history frame 3
+        lidar = False if self._config["encoder"]["latent"] else current
+        return SensorConfig(cam_f0=current, cam_l0=current, cam_l1=False, cam_l2=False, cam_r0=current,
+                            cam_r1=False, cam_r2=False, cam_b0=False, lidar_pc=lidar)
+
+    def get_feature_builders(self) -> list[AbstractFeatureBuilder]:
+        return [TransfuserFeatureBuilder(self._config["encoder"])]
+
+    def get_target_builders(self) -> list[AbstractTargetBuilder]:
+        return [TransfuserTargetBuilder(self._config["encoder"])]
+
+    def forward(self, features: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        encoded = self._transfuser_model(features)
+        out = {k: encoded[k] for k in ("agent_states", "agent_labels", "bev_semantic_map")}
+        out.update(self._planner(encoded, features["status_feature"]))
+        return out
+
+    def compute_loss_terms(self, features, targets, predictions) -> dict[str, torch.Tensor]:
+        """The weighted total ``loss`` and every term (perception terms unweighted), for the logs."""
+        cfg = self._config["loss"]
+        agent_class, agent_box = agent_detection_loss(targets, predictions, self._config["encoder"])
+        bev = bev_semantic_loss(targets, predictions)
+        plan = planner_loss(predictions, targets["trajectory"], {k: cfg[k] for k in resolve_loss_config(None)})
+        total = cfg["bev_weight"] * bev + cfg["agent_weight"] * (agent_class + agent_box) + plan.pop("loss")
+        return {"loss": total, "bev_semantic": bev.detach(), "agent_class": agent_class.detach(),
+                "agent_box": agent_box.detach(), **plan}
+
+    def compute_loss(self, features, targets, predictions) -> torch.Tensor:
+        return self.compute_loss_terms(features, targets, predictions)["loss"]
+
+    def get_optimizers(self) -> torch.optim.Optimizer:
+        """AdamW; no weight decay on 1-D parameters (biases, norms, Mamba D) and on Mamba's A_log."""
+        decay, no_decay = [], []
+        for name, param in self.named_parameters():
+            if param.requires_grad:
+                (no_decay if param.ndim <= 1 or name.endswith("A_log") else decay).append(param)
+        groups = [{"params": decay, "weight_decay": self._config["weight_decay"]},
+                  {"params": no_decay, "weight_decay": 0.0}]
+        return torch.optim.AdamW(groups, lr=self._config["lr"])
+
+
+register_agent("demo_e2e", DeMoE2EAgent)

@@ -1,0 +1,117 @@
+"""One directory per run, so that every output (checkpoints, logs, scores, renders) sits next to the config and the
+provenance that produced it.
+
+Layout of `<exp_root>/<name>/`:
+
+    config.yaml        the resolved config (exactly what ran)
+    metadata.json      git commit, package versions, metric version, command line, time
+    checkpoints/       last.pt (every epoch), best.pt (lowest val loss), epoch_NNN.pt (if asked)
+    logs/              steps.jsonl (per logged step), epochs.csv (per epoch train/val loss)
+
+`<exp_root>` is `$NAVSIM_EXP_ROOT` when set (as in NAVSIM), else `<repo>/exp`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+from navsim_io.config import dump_config
+from navsim_io.paths import DatasetPaths
+from navsim_io.pdm.evaluation import git_commit, package_versions
+
+# The model side of the stack, on top of the evaluator's stamp packages (navsim_io never imports torch, so it does
+# not list it); versions are read from package metadata, nothing is imported.
+MODEL_PACKAGES = ("torch", "torchvision", "timm", "einops", "opencv-python-headless", "pyyaml")
+
+
+def experiment_root() -> Path:
+    """`$NAVSIM_EXP_ROOT` if set, else `<repo>/exp` (navsim_io.paths' rule)."""
+    return DatasetPaths.resolve(split="").exp_root
+
+
+def all_package_versions() -> dict[str, str]:
+    """The evaluator's stamp versions plus the torch stack."""
+    return package_versions(MODEL_PACKAGES)
+
+
+def run_metadata(metric_version: str | None = None, **extra: Any) -> dict[str, Any]:
+    """Provenance for any output: git commit, package versions, metric version, host, command line, UTC time."""
+    out = {
+        "git_commit": git_commit(),  # "<sha>", "<sha>-dirty" or "unknown"
+        "packages": all_package_versions(),
+        "metric_version": metric_version,
+        "platform": platform.platform(),
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv and sys.argv[0] else None,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    out.update(extra)
+    return out
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write via a temporary file and os.replace, so a crash never leaves a half-written file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class Experiment:
+    """Paths of one run's directory; `prepare` writes config.yaml and metadata.json."""
+
+    def __init__(self, directory: str | Path):
+        self.dir = Path(directory)
+
+    @classmethod
+    def named(cls, name: str, root: str | Path | None = None) -> "Experiment":
+        if not name or "/" in name or name in (".", ".."):
+            raise ValueError(f"experiment name must be a plain directory name, got '{name}'")
+        return cls((Path(root) if root is not None else experiment_root()) / name)
+
+    @property
+    def config_path(self) -> Path:
+        return self.dir / "config.yaml"
+
+    @property
+    def metadata_path(self) -> Path:
+        return self.dir / "metadata.json"
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        return self.dir / "checkpoints"
+
+    @property
+    def logs_dir(self) -> Path:
+        return self.dir / "logs"
+
+    @property
+    def last_checkpoint(self) -> Path:
+        return self.checkpoints_dir / "last.pt"
+
+    @property
+    def best_checkpoint(self) -> Path:
+        return self.checkpoints_dir / "best.pt"
+
+    def subdir(self, name: str) -> Path:
+        """A named output folder inside the run (e.g. `eval`, `renders`), created on demand."""
+        path = self.dir / name
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def prepare(self, config: Mapping, metric_version: str | None = None, **extra: Any) -> dict[str, Any]:
+        """Create the layout and (re)write config.yaml + metadata.json; returns the metadata written."""
+        for path in (self.dir, self.checkpoints_dir, self.logs_dir):
+            path.mkdir(parents=True, exist_ok=True)
+        meta = run_metadata(metric_version=metric_version, experiment_dir=str(self.dir), **extra)
+        write_text_atomic(self.config_path, dump_config(config))
+        write_text_atomic(self.metadata_path, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        return meta
+
+    def __repr__(self) -> str:
+        return f"Experiment({str(self.dir)!r})"

@@ -1,0 +1,151 @@
+"""The plumbing every command shares: resolve a split's paths, open its loader, identify the dataset, and open
+(building what is missing) its metric cache — so the trainer, the evaluator and the renderer see one dataset the
+same way.
+
+Caches are keyed by a dataset id, never by split name alone: tokens do not identify a scene across datasets (two
+synthetic presets with the same seed reuse token names), so caches of different datasets must not share a folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import sys
+import traceback
+from pathlib import Path
+from typing import Callable
+
+from navsim_io.config import ConfigError
+from navsim_io.paths import DatasetPaths
+
+# The config keys these functions read, with the evaluator's defaults; tools embed them in their own configs.
+SPLIT_DEFAULTS = {
+    "split": "navtest",
+    "metric": "v1.1",  # v1.1 | v2
+    "workers": 1,
+    "data_root": None,
+    "maps_root": None,
+    "exp_root": None,
+    "splits_dir": None,
+    "metric_cache": None,  # default <exp_root>/metric_cache/<dataset id>/<split>_<metric>
+    "force_cache": False,  # rebuild every metric-cache entry of the split
+    "max_scenes": None,
+    "progress": True,
+}
+
+
+def ensure_synthetic_dataset(root: Path) -> None:
+    """The one hook to the synthetic world: generate the default dataset the first time a command needs it.
+
+    A dataset already at `root` (whatever preset made it) is used as it is, never regenerated.
+    """
+    if (root / "navsim_logs").is_dir():
+        return
+    try:
+        from navsim_io.synthetic import ensure_dataset
+    except ImportError as exc:
+        raise ConfigError(f"no dataset at {root} and the synthetic generator is unavailable ({exc}); "
+                          f"pass data_root= or set OPENSCENE_DATA_ROOT") from None
+    ensure_dataset(root, "default")
+
+
+def resolve_paths(cfg: dict) -> DatasetPaths:
+    """The split's roots (arguments > NAVSIM env vars > synthetic default, generated on first use)."""
+    paths = DatasetPaths.resolve(cfg["split"], data_root=cfg["data_root"], maps_root=cfg["maps_root"],
+                                 exp_root=cfg["exp_root"], splits_dir=cfg["splits_dir"])
+    if paths.uses_default_data:
+        ensure_synthetic_dataset(paths.data_root)
+    return paths
+
+
+def dataset_id(data_root: Path) -> str:
+    """A name for the dataset behind `data_root`: its folder name + a hash of its resolved path and of the
+    synthetic generator's stamp when there is one (so regenerating with another preset changes the id)."""
+    from navsim_io.synthetic import dataset_info
+
+    data_root = Path(data_root)
+    text = str(data_root.resolve()) + json.dumps(dataset_info(data_root), sort_keys=True)
+    return f"{data_root.name}-{hashlib.sha1(text.encode()).hexdigest()[:10]}"
+
+
+def open_split(cfg: dict, paths: DatasetPaths, sensor_config=None):
+    """The split's LoaderSpec (re-openable in worker processes) and its loader."""
+    from navsim_io.pdm.cache_builder import LoaderSpec
+    from navsim_io.splits import read_split
+
+    data_split, scene_filter = read_split(paths.splits_dir, cfg["split"])
+    if cfg["max_scenes"] is not None:
+        scene_filter = dataclasses.replace(scene_filter, max_scenes=int(cfg["max_scenes"]))
+    spec = LoaderSpec(paths.data_root / "navsim_logs" / data_split, paths.data_root / "sensor_blobs" / data_split,
+                      scene_filter, paths.maps_root)
+    loader = spec.open(sensor_config)
+    if not loader.tokens:
+        raise ConfigError(f"split '{cfg['split']}' has no scenes in {spec.data_path} (wrong data_root or split?)")
+    return spec, loader
+
+
+def merged_sensor_config(configs):
+    """The union of SensorConfigs (sensors and frames): one loader then serves every agent / panel that needs one
+    of them."""
+    configs = list(configs)
+    merged = {}
+    for f in dataclasses.fields(configs[0]):
+        values = [getattr(c, f.name) for c in configs]
+        if any(v is True for v in values):
+            merged[f.name] = True
+        else:
+            merged[f.name] = sorted({i for v in values if not isinstance(v, bool) for i in v}) or False
+    return type(configs[0])(**merged)
+
+
+def cache_root(cfg: dict, paths: DatasetPaths) -> Path:
+    """`metric_cache=` if given, else one folder per dataset, split and metric (PDM-Closed differs per metric)."""
+    if cfg["metric_cache"]:
+        return Path(cfg["metric_cache"])
+    return paths.exp_root / "metric_cache" / dataset_id(paths.data_root) / f"{cfg['split']}_{cfg['metric']}"
+
+
+def feature_cache_root(paths: DatasetPaths) -> Path:
+    """Default training feature cache of a dataset (the builders' settings key entries inside it)."""
+    return paths.exp_root / "training_cache" / dataset_id(paths.data_root)
+
+
+def rebuild_command(cfg: dict, root: Path) -> str:
+    """The command that rebuilds this split's metric cache at `root` from this dataset."""
+    parts = ["python tools/eval_navsim.py mode=cache", f"split={cfg['split']}", f"metric={cfg['metric']}",
+             f"metric_cache={root}", "force_cache=true"]
+    parts += [f"{k}={cfg[k]}" for k in ("data_root", "maps_root", "splits_dir") if cfg[k] is not None]
+    return " ".join(parts)
+
+
+def prepare_cache(cfg: dict, paths: DatasetPaths, spec, loader):
+    """Open the split's metric cache (tied to this dataset), building entries that are absent or stale."""
+    from navsim_io.pdm.cache_builder import build_metric_cache
+    from navsim_io.pdm.metric_cache import MetricCache
+
+    root = cache_root(cfg, paths)
+    cache = MetricCache(root, rebuild_hint=rebuild_command(cfg, root), metric=cfg["metric"],
+                        dataset=dataset_id(paths.data_root))
+    report = build_metric_cache(spec, cache, loader.tokens, workers=int(cfg["workers"]),
+                                force=bool(cfg["force_cache"]), progress=bool(cfg["progress"]), loader=loader)
+    print(f"metric cache {root}: {report.summary()}", flush=True)
+    return cache, report
+
+
+def run_command(body: Callable[[], int], on_interrupt: str = "rerun the same command to resume") -> int:
+    """A tool's exit codes, the same for every command: 2 for a usage error (its message alone), 130 when
+    interrupted (with what to do next), 1 for any other failure (the traceback for bug reports, then a one-line
+    reason). `--help` (SystemExit) passes through."""
+    try:
+        return body()
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: {on_interrupt}", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        traceback.print_exc()
+        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1

@@ -1,0 +1,206 @@
+"""Benchmark the DeMo-E2E++ planner: its latency next to TransFuser's, the Mamba scan variants, the CPU training step.
+
+  python tools/bench_planner.py                          # CPU, torch's default threads
+  python tools/bench_planner.py threads=2 repeats=20
+  python tools/bench_planner.py device=cuda batch=16
+
+Figures (medians over `repeats` after `warmup` runs; random inputs of the configured shapes; eval mode, no_grad):
+  1. parameters of the encoder and the planner at the paper and the CPU setting;
+  2. per setting: TransFuser (encoder + its heads, i.e. NAVSIM's TransFuser agent), its trajectory head alone, the
+     DeMo planner on the encoder's outputs, the whole DeMo agent; the planner's share relative to TransFuser (the
+     target: DeMo adds <= 25 % to TransFuser at the paper resolution) and relative to the trajectory head it
+     replaces. The runs are interleaved so that every variant sees the same machine load;
+  3. the Mamba scan variants (reference loop, fused, parallel) forward and forward+backward at the shape of one
+     hybrid-layer Mamba of the paper setting (scan_batch x K sequences of T steps, d_inner 2C, d_state 16);
+  4. the training step of the whole DeMo agent at the CPU setting (forward, loss, backward, AdamW step) and the
+     projected minutes for `train_scenes` scenes x the config's epochs.
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from e2e.demo_agent import DeMoE2EAgent
+from e2e.layers.mamba import selective_scan
+from navsim_io.config import ConfigError, parse_tool_args, read_yaml
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULTS = {
+    "paper_config": str(REPO / "configs" / "demo_e2e.yaml"),
+    "cpu_config": str(REPO / "configs" / "demo_e2e_cpu.yaml"),
+    "device": "cpu",
+    "threads": 0,  # torch.set_num_threads; 0 = torch's default
+    "batch": 1,
+    "repeats": 10,
+    "warmup": 2,
+    "scan_batch": 4,  # scenes per scan timing: scan_batch * K sequences
+    "scan_repeats": 5,
+    "train_step": True,
+    "train_steps": 5,
+    "train_scenes": 2000,
+    "seed": 0,
+}
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _median_ms(times: list[float]) -> float:
+    return 1e3 * statistics.median(times)
+
+
+def build_agent(path: str) -> tuple[DeMoE2EAgent, dict]:
+    """The DeMo agent of a config YAML (its `train:` section returned separately)."""
+    config = read_yaml(path)
+    train = config.pop("train", {}) or {}
+    return DeMoE2EAgent(config), train
+
+
+def random_batch(agent: DeMoE2EAgent, batch: int, device: torch.device, seed: int) -> tuple[dict, dict]:
+    """Features and targets with the shapes of the agent's builders."""
+    enc = agent.config["encoder"]
+    g = torch.Generator().manual_seed(seed)
+    raster = int(round((enc["lidar_max_x"] - enc["lidar_min_x"]) * enc["pixels_per_meter"]))
+    features = {"camera_feature": torch.rand(batch, 3, enc["camera_height"], enc["camera_width"], generator=g),
+                "lidar_feature": torch.rand(batch, 1, raster, raster, generator=g),
+                "status_feature": torch.rand(batch, 8, generator=g)}
+    labels = torch.zeros(batch, enc["num_bounding_boxes"], dtype=torch.bool)
+    labels[:, :5] = True
+    targets = {"trajectory": torch.cumsum(torch.rand(batch, enc["num_poses"], 3, generator=g), dim=1),
+               "agent_states": torch.rand(batch, enc["num_bounding_boxes"], 5, generator=g) * 10,
+               "agent_labels": labels,
+               "bev_semantic_map": torch.randint(0, enc["num_bev_classes"],
+                                                 (batch, enc["bev_pixel_height"], enc["bev_pixel_width"]),
+                                                 generator=g)}
+    move = lambda d: {k: v.to(device) for k, v in d.items()}  # noqa: E731
+    return move(features), move(targets)
+
+
+def params(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def latency(agent: DeMoE2EAgent, cfg: dict, device: torch.device) -> dict[str, float]:
+    """Interleaved medians (ms) of TransFuser, its trajectory head, the DeMo planner and the DeMo agent."""
+    agent.to(device).eval()
+    features, _ = random_batch(agent, cfg["batch"], device, cfg["seed"])
+    encoder, planner = agent._transfuser_model, agent._planner
+    with torch.no_grad():
+        encoded = encoder(features)
+        runs = {
+            "transfuser": lambda: encoder(features),
+            "trajectory_head": lambda: encoder._trajectory_head(encoded["trajectory_query"][:, None]),
+            "planner": lambda: planner(encoded, features["status_feature"]),
+            "demo_agent": lambda: agent(features),
+        }
+        times: dict[str, list[float]] = {k: [] for k in runs}
+        for i in range(cfg["warmup"] + cfg["repeats"]):
+            for name, run in runs.items():
+                _sync(device)
+                start = time.perf_counter()
+                run()
+                _sync(device)
+                if i >= cfg["warmup"]:
+                    times[name].append(time.perf_counter() - start)
+    return {k: _median_ms(v) for k, v in times.items()}
+
+
+def scan_timings(agent: DeMoE2EAgent, cfg: dict, device: torch.device) -> tuple[tuple, dict]:
+    """Forward and forward+backward ms of each scan variant at one hybrid-layer Mamba's shape."""
+    p = agent.config["planner"]
+    seqs, length, dim, state = cfg["scan_batch"] * p["num_modes"], p["num_poses"], p["expand"] * p["d_model"], \
+        p["d_state"]
+    g = torch.Generator().manual_seed(cfg["seed"])
+    inputs = [torch.randn(seqs, length, dim, generator=g), torch.rand(seqs, length, dim, generator=g) * 0.1,
+              -torch.arange(1, state + 1, dtype=torch.float32).repeat(dim, 1),
+              torch.randn(seqs, length, state, generator=g), torch.randn(seqs, length, state, generator=g)]
+    inputs = [t.to(device).requires_grad_() for t in inputs]
+    methods = ["reference", "fused", "parallel"] + (["auto"] if device.type == "cuda" else [])
+    out = {}
+    for method in methods:
+        fwd, both = [], []
+        for i in range(1 + cfg["scan_repeats"]):
+            _sync(device)
+            start = time.perf_counter()
+            with torch.no_grad():
+                selective_scan(*inputs, method=method)
+            _sync(device)
+            mid = time.perf_counter()
+            selective_scan(*inputs, method=method).sum().backward()
+            _sync(device)
+            if i:
+                fwd.append(mid - start)
+                both.append(time.perf_counter() - mid)
+        out[method] = (_median_ms(fwd), _median_ms(both))
+    return (seqs, length, dim, state), out
+
+
+def train_step_seconds(agent: DeMoE2EAgent, batch: int, steps: int, device: torch.device, seed: int) -> float:
+    agent.to(device).train()
+    features, targets = random_batch(agent, batch, device, seed)
+    optimizer = agent.get_optimizers()
+    times = []
+    for i in range(steps + 1):
+        _sync(device)
+        start = time.perf_counter()
+        loss = agent.compute_loss(features, targets, agent(features))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        _sync(device)
+        if i:
+            times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        cfg = parse_tool_args(argv, DEFAULTS, __doc__)
+    except ConfigError as exc:
+        print(f"bench_planner: {exc}", file=sys.stderr)
+        return 2
+    if cfg["threads"]:
+        torch.set_num_threads(int(cfg["threads"]))
+    device = torch.device(cfg["device"])
+    torch.manual_seed(cfg["seed"])
+    print(f"device {device}, torch {torch.__version__}, threads {torch.get_num_threads()}, batch {cfg['batch']}")
+    agents = {}
+    for setting in ("paper", "cpu"):
+        agents[setting] = build_agent(cfg[f"{setting}_config"])
+        agent = agents[setting][0]
+        p = agent.config["planner"]
+        print(f"\n[{setting}] {cfg[f'{setting}_config']}: K {p['num_modes']}, T {p['num_poses']}, C {p['d_model']}, "
+              f"{p['hybrid_layers']} hybrid layers, {p['deform_heads']}x{p['deform_points']} deformable points")
+        print(f"  parameters: encoder {params(agent._transfuser_model):,}, planner {params(agent._planner):,} "
+              f"(TransFuser trajectory head, unused by DeMo: {params(agent._transfuser_model._trajectory_head):,})")
+        ms = latency(agent, cfg, device)
+        print(f"  latency ms: TransFuser {ms['transfuser']:.1f}, its trajectory head {ms['trajectory_head']:.3f}, "
+              f"DeMo planner {ms['planner']:.1f}, DeMo agent {ms['demo_agent']:.1f}")
+        print(f"  DeMo planner / TransFuser = {100 * ms['planner'] / ms['transfuser']:.1f} % "
+              f"(DeMo agent / TransFuser - 1 = {100 * (ms['demo_agent'] / ms['transfuser'] - 1):.1f} %); "
+              f"DeMo planner / trajectory head = {ms['planner'] / ms['trajectory_head']:.0f}x")
+
+    shape, scans = scan_timings(agents["paper"][0], cfg, device)
+    print(f"\n[mamba scan] (sequences, T, d_inner, d_state) = {shape}: ms forward / forward+backward")
+    for method, (fwd, both) in scans.items():
+        print(f"  {method:<9} {fwd:8.2f} / {both:8.2f}   (x{scans['reference'][1] / both:.2f} vs reference fwd+bwd)")
+
+    if cfg["train_step"]:
+        agent, train = agents["cpu"]
+        batch, epochs = int(train.get("batch_size", 16)), int(train.get("epochs", 1))
+        seconds = train_step_seconds(agent, batch, cfg["train_steps"], device, cfg["seed"])
+        steps = cfg["train_scenes"] // batch * epochs
+        print(f"\n[cpu training step] batch {batch}: {seconds:.3f} s/step -> {cfg['train_scenes']} scenes x "
+              f"{epochs} epochs = {steps} steps = {steps * seconds / 60:.1f} min (model only, no data loading)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
