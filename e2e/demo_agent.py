@@ -28,6 +28,21 @@ PERCEPTION_LOSS_DEFAULTS = {"bev_weight": 1.0, "agent_weight": 1.0}
 OPTIMIZER_DEFAULTS = {"lr": 1e-4, "weight_decay": 1e-4}
 
 
+def planning_errors(trajectory: torch.Tensor, target: torch.Tensor,
+                    mode_trajectories: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """ADE / FDE (m, xy) of the planned (top-scoring) trajectory: what the agent drives, unlike the winner-take-all
+    terms that only see the nearest mode, so a planning metric that ``train.monitor`` can select checkpoints by.
+    With the modes (B, K, T, >=2) also ``min_ade``, the ADE of the nearest mode: the gap between the two is what
+    the scores lose by picking a worse mode."""
+    target = target[..., :2].to(trajectory.dtype)
+    error = torch.linalg.vector_norm(trajectory[..., :2] - target, dim=-1)
+    errors = {"plan_ade": error.mean(), "plan_fde": error[:, -1].mean()}
+    if mode_trajectories is not None:
+        mode_error = torch.linalg.vector_norm(mode_trajectories[..., :2] - target[:, None], dim=-1).mean(-1)
+        errors["min_ade"] = mode_error.min(dim=1).values.mean()
+    return errors
+
+
 class DeMoE2EAgent(AbstractAgent):
     """TransFuser encoder + DeMoPlanner; forward returns the planner's outputs (``trajectory`` = best mode) and
     the encoder's perception outputs (``agent_states``, ``agent_labels``, ``bev_semantic_map``)."""
@@ -99,7 +114,9 @@ class DeMoE2EAgent(AbstractAgent):
         plan = planner_loss(predictions, targets["trajectory"], {k: cfg[k] for k in resolve_loss_config(None)})
         total = cfg["bev_weight"] * bev + cfg["agent_weight"] * (agent_class + agent_box) + plan.pop("loss")
         return {"loss": total, "bev_semantic": bev.detach(), "agent_class": agent_class.detach(),
-                "agent_box": agent_box.detach(), **plan}
+                "agent_box": agent_box.detach(), **plan,
+                **planning_errors(predictions["trajectory"].detach(), targets["trajectory"],
+                                  predictions["mode_trajectories"].detach())}
 
     def compute_loss(self, features, targets, predictions) -> torch.Tensor:
         return self.compute_loss_terms(features, targets, predictions)["loss"]

@@ -44,7 +44,14 @@ PLANNER_DEFAULTS: dict = {
     "bev_channels": 64,  # channels of the encoder's bev_feature_map
     "status_dim": 8,
     "use_ego_query": True,  # add the encoder's decoded trajectory_query to F_ego
+    "ego_norm": False,  # LayerNorm on F_ego: the raw status (m/s, m/s^2, one-hot) and the ego query differ in scale
+    # Output parametrisation: "none" = waypoints regressed directly (the paper); "constant_velocity" = the heads
+    # predict offsets from the constant-velocity rollout of the current ego velocity (an anchor prior, as
+    # DiffusionDrive's anchors), so the network learns only the manoeuvre, not the speed it is told.
+    "motion_prior": "none",
 }
+MOTION_PRIORS = ("none", "constant_velocity")
+STATUS_VELOCITY = slice(4, 6)  # status_feature = driving_command(4) + velocity(2) + acceleration(2), ego frame
 
 
 def resolve_planner_config(config: dict | None) -> dict:
@@ -54,6 +61,8 @@ def resolve_planner_config(config: dict | None) -> dict:
     if unknown:
         raise ValueError(f"unknown planner config key(s) {unknown}; known keys: {sorted(PLANNER_DEFAULTS)}")
     resolved = {**PLANNER_DEFAULTS, **config}
+    if resolved["motion_prior"] not in MOTION_PRIORS:
+        raise ValueError(f"planner config 'motion_prior' = {resolved['motion_prior']!r}; known: {MOTION_PRIORS}")
     if resolved["hybrid_layers"] < 1:
         raise ValueError("planner config 'hybrid_layers' must be >= 1: the cascade produces the final modes")
     return resolved
@@ -137,6 +146,7 @@ class DeMoPlanner(nn.Module):
 
         # Context tokens (the encoder's bev_tokens already carry its learned position embedding).
         self.ego_mlp = _mlp(cfg["status_dim"], c, c)
+        self.ego_norm = nn.LayerNorm(c) if cfg["ego_norm"] else nn.Identity()
         # Per-pixel Linear(C + bev_channels -> C) on [upsampled tokens, FPN map], split in its two column blocks:
         # the token block commutes with bilinear upsampling, so it runs on the 64 tokens instead of 64x64 pixels.
         self.bev_token_proj = nn.Linear(c, c)
@@ -195,6 +205,15 @@ class DeMoPlanner(nn.Module):
         dense = up.permute(0, 2, 3, 1) + self.bev_fpn_proj(bev_feature_map.to(up.dtype).permute(0, 2, 3, 1))
         return self.bev_norm(F.relu(dense)).permute(0, 3, 1, 2).contiguous()  # once here, not per grid_sample
 
+    def motion_prior(self, status_feature: torch.Tensor) -> torch.Tensor:
+        """(B, T, 3) prior the heads' outputs are offsets from: zeros, or the constant-velocity rollout of the ego
+        velocity (x, y = v * t in the ego frame, heading 0)."""
+        b, t = status_feature.shape[0], self.num_poses
+        prior = status_feature.new_zeros(b, t, 3)
+        if self.config["motion_prior"] == "constant_velocity":
+            prior[..., :2] = status_feature[:, None, STATUS_VELOCITY] * self.times.to(prior.dtype)
+        return prior
+
     def forward(self, encoder_out: dict, status_feature: torch.Tensor) -> dict:
         self._check_inputs(encoder_out, status_feature)
         f_bev = encoder_out["bev_tokens"]
@@ -202,7 +221,7 @@ class DeMoPlanner(nn.Module):
         f_ego = self.ego_mlp(status_feature.to(f_bev.dtype))
         if self.config["use_ego_query"]:
             f_ego = f_ego + encoder_out["trajectory_query"]
-        f_ego = f_ego[:, None]
+        f_ego = self.ego_norm(f_ego)[:, None]
         context = torch.cat([f_bev, f_agent, f_ego], dim=1)
         interaction = torch.cat([f_agent, f_ego], dim=1)
         dense_bev = self.dense_bev(f_bev, encoder_out["bev_feature_map"])
@@ -212,14 +231,15 @@ class DeMoPlanner(nn.Module):
         for block in self.state_cross:
             q_s = block(q_s, context)
         q_s = self.state_mamba(q_s)
-        ts_trajectory = _pose(self.state_head(q_s))
+        prior = self.motion_prior(status_feature.to(f_bev.dtype))
+        ts_trajectory = _pose(self.state_head(q_s) + prior)
 
         q_m = self.mode_embedding.weight[None] + f_ego
         for block in self.mode_cross:
             q_m = block(q_m, context)
         for block in self.mode_self:
             q_m = block(q_m)
-        m_trajectories = _pose(self.mode_head(q_m).view(b, k, t, 3))
+        m_trajectories = _pose(self.mode_head(q_m).view(b, k, t, 3) + prior[:, None])
         m_scores = self.mode_score_head(q_m).squeeze(-1)
 
         q_h = q_m[:, :, None] + q_s[:, None]

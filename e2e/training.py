@@ -307,8 +307,8 @@ def agent_from_checkpoint(path: str | Path, map_location: str | torch.device = "
     try:
         agent = build_agent(name, config)
     except KeyError as exc:
-        raise ValueError(f"{path}: agent '{name}' is not registered ({exc}); import the module that registers "
-                         f"it") from None
+        raise ValueError(f"{path}: agent '{name}' is not registered ({exc}); list the module that registers it "
+                         f"in e2e.agents.AGENT_MODULES") from None
     load_model_state(agent, state, path)
     return agent.to(map_location)
 

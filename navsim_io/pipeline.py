@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import shutil
 import sys
 import traceback
 from pathlib import Path
@@ -131,6 +132,34 @@ def prepare_cache(cfg: dict, paths: DatasetPaths, spec, loader):
                                 force=bool(cfg["force_cache"]), progress=bool(cfg["progress"]), loader=loader)
     print(f"metric cache {root}: {report.summary()}", flush=True)
     return cache, report
+
+
+RESULTS_KEY_FILE = "results_key.json"
+
+
+def file_key(path: str | Path) -> dict:
+    """What identifies a weights file's content cheaply: resolved path, size and modification time (a rewritten
+    last.pt changes it)."""
+    stat = Path(path).stat()
+    return {"path": str(Path(path).resolve()), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+
+
+def drop_stale_results(out_dir: Path, key: dict) -> None:
+    """Remove the scores in `out_dir` if they were made under another `key` (dataset, weights), then record `key`.
+
+    The evaluator resumes from the rows already in `out_dir`; its stamp names the agent, the metric and the token
+    names, not the weights or the dataset behind them, so rows of other weights (training went on, another
+    checkpoint) or of another dataset (same token names) would otherwise be reused as they are.
+    """
+    out_dir = Path(out_dir)
+    marker = out_dir / RESULTS_KEY_FILE
+    if marker.is_file() and json.loads(marker.read_text()) != key:
+        stale = [*out_dir.glob("pdm_score*"), *out_dir.glob("shard_*_of_*")]
+        for path in stale:
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        print(f"{out_dir}: removed {len(stale)} result files of other weights or another dataset", flush=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps(key, sort_keys=True) + "\n")
 
 
 def run_command(body: Callable[[], int], on_interrupt: str = "rerun the same command to resume") -> int:

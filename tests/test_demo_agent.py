@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from e2e.agents import build_agent
-from e2e.demo_agent import DeMoE2EAgent
+from e2e.demo_agent import DeMoE2EAgent, planning_errors
 
 ENCODER = {"camera_width": 128, "camera_height": 32, "pixels_per_meter": 1.0, "backbone_channels": [8, 8, 16, 16],
            "backbone_stem_width": 8, "backbone_depths": [1, 1, 1, 1], "n_head": 2, "d_model": 32, "tf_d_ffn": 64,
@@ -46,6 +46,8 @@ def test_forward_and_loss_terms():
     assert out["trajectory"].shape == (2, 8, 3) and out["mode_trajectories"].shape == (2, 3, 8, 3)
     assert out["bev_semantic_map"].shape == (2, 7, 32, 64) and out["agent_states"].shape == (2, 30, 5)
     terms = agent.compute_loss_terms(features, targets, out)
+    assert terms["plan_ade"].item() == pytest.approx(planning_errors(out["trajectory"], targets["trajectory"])
+                                                     ["plan_ade"].item())
     expected = (2.0 * terms["bev_semantic"] + 0.5 * (terms["agent_class"] + terms["agent_box"]) + terms["ts"]
                 + terms["mode_reg"] + terms["mode_cls"] + 3.0 * (terms["final_reg"] + terms["final_cls"]))
     assert terms["loss"].item() == pytest.approx(expected.item(), rel=1e-5)
@@ -53,6 +55,21 @@ def test_forward_and_loss_terms():
     planner_grads = [p.grad for p in agent._planner.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in planner_grads)
     assert agent._transfuser_model._backbone.c5_conv.weight.grad.abs().sum() > 0  # the planner trains the encoder
+
+
+def test_planning_errors_of_the_driven_trajectory():
+    target = torch.zeros(2, 8, 3)
+    plan = torch.zeros(2, 8, 3)
+    plan[0, :, 0] = 3.0  # 3 m ahead at every pose
+    plan[1, -1, :2] = torch.tensor([6.0, 8.0])  # only the last pose off, by 10 m
+    plan[..., 2] = 1.0  # heading does not count
+    modes = torch.stack([plan, torch.full_like(plan, 100.0), plan + 0.5], dim=1)  # (2, 3, 8, 3)
+    modes[1, 2] = 0.0  # sample 1: a perfect mode that the plan did not pick
+    errors = planning_errors(plan, target, modes)
+    assert errors["plan_ade"].item() == pytest.approx((3.0 + 10.0 / 8) / 2)
+    assert errors["plan_fde"].item() == pytest.approx((3.0 + 10.0) / 2)
+    assert errors["min_ade"].item() == pytest.approx((3.0 + 0.0) / 2)
+    assert set(planning_errors(plan, target)) == {"plan_ade", "plan_fde"}
 
 
 def test_optimizer_skips_the_unused_transfuser_head_and_decays_only_matrices():

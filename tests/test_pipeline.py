@@ -19,7 +19,8 @@ from e2e.agents import EgoStatusMLPAgent, agent_section, build_agent
 from e2e.training import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint
 from navsim_io.paths import DatasetPaths
 from navsim_io.pdm.metric_cache import MetricCache, MetricCacheDatasetError, load_world, save_world
-from navsim_io.pipeline import cache_root, dataset_id, feature_cache_root, merged_sensor_config
+from navsim_io.pipeline import (cache_root, dataset_id, drop_stale_results, feature_cache_root,
+                                merged_sensor_config)
 from navsim_io.scene import SensorConfig
 from tests.eval_world_fixtures import straight_world, write_straight_dataset
 
@@ -98,7 +99,17 @@ def test_eval_scores_a_checkpoint_without_agent_config(tmp_path, capsys):
     assert cli.main(["agent=ego_mlp", f"checkpoint={ckpt}", f"out={tmp_path / 'run'}", *common]) == 0
     stamp = json.loads((tmp_path / "run" / "pdm_score.json").read_text())
     assert stamp["counts"]["tokens"] == 4 and stamp["counts"]["valid"] == 4
-    capsys.readouterr()
+    first = (tmp_path / "run" / "pdm_score.csv").read_text()
+    assert "0 resumed" in capsys.readouterr().out
+    # Training went on: the same checkpoint path now holds other weights -> rescored, never resumed.
+    torch.manual_seed(1)
+    _checkpoint(ckpt, EgoStatusMLPAgent({"hidden_layer_dim": 16, "num_poses": 8}))
+    assert cli.main(["agent=ego_mlp", f"checkpoint={ckpt}", f"out={tmp_path / 'run'}", *common]) == 0
+    out = capsys.readouterr().out
+    assert "result files of other weights or another dataset" in out and "0 resumed" in out
+    assert (tmp_path / "run" / "pdm_score.csv").read_text() != first
+    assert cli.main(["agent=ego_mlp", f"checkpoint={ckpt}", f"out={tmp_path / 'run'}", *common]) == 0
+    assert "4 resumed" in capsys.readouterr().out  # unchanged weights: resumed as before
     assert cli.main(["agent=transfuser", f"checkpoint={ckpt}", *common]) == 2
     assert "holds agent 'ego_mlp', not agent=transfuser" in capsys.readouterr().err
 
@@ -175,6 +186,20 @@ def test_two_datasets_with_the_same_tokens_never_share_worlds(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"not {dataset_id(tmp_path / 'b' / 'data')}" in err
     assert f"mode=cache split=navtest metric=v1.1 metric_cache={shared} force_cache=true" in err
+
+
+def test_drop_stale_results_keeps_rows_of_the_same_key_only(tmp_path):
+    run = tmp_path / "run"
+    drop_stale_results(run, {"dataset": "a", "weights": None})
+    (run / "pdm_score.rows.csv").write_text("token\n")
+    (run / "pdm_score.states").mkdir()  # v2's simulated states
+    (run / "pdm_score.states" / "t.npy").write_bytes(b"")
+    (run / "shard_0_of_2.csv").write_text("")
+    (run / "notes.txt").write_text("mine")
+    drop_stale_results(run, {"dataset": "a", "weights": None})
+    assert (run / "pdm_score.rows.csv").is_file() and (run / "pdm_score.states").is_dir()
+    drop_stale_results(run, {"dataset": "b", "weights": None})
+    assert sorted(p.name for p in run.iterdir()) == ["notes.txt", "results_key.json"]
 
 
 def test_merged_sensor_config_is_the_union():

@@ -103,6 +103,35 @@ def test_config_and_input_errors_name_the_problem():
         planner(missing, torch.randn(2, 8))
 
 
+def _zero_last_layers(planner):
+    """Heads output 0, so every trajectory is the motion prior (the cascade adds offsets to the previous layer)."""
+    for head in [planner.state_head, planner.mode_head] + [layer.traj_head for layer in planner.hybrid]:
+        torch.nn.init.zeros_(head[-1].weight)
+        torch.nn.init.zeros_(head[-1].bias)
+
+
+@pytest.mark.parametrize("prior", ["none", "constant_velocity"])
+def test_heads_predict_offsets_from_the_motion_prior(prior):
+    torch.manual_seed(0)
+    planner = DeMoPlanner({**TINY, "motion_prior": prior, "ego_norm": True}).eval()
+    _zero_last_layers(planner)
+    status = torch.zeros(2, 8)
+    status[:, 4:6] = torch.tensor([[10.0, 0.0], [4.0, -1.0]])  # ego-frame velocity (vx, vy)
+    status[:, 6:8] = 3.0  # acceleration is not part of the constant-velocity prior
+    with torch.no_grad():
+        out = planner(encoder_out(2), status)
+    t = 0.5 * torch.arange(1, 9, dtype=torch.float32)
+    expected = torch.zeros(2, 8, 3)
+    if prior == "constant_velocity":
+        expected[0, :, 0] = 10.0 * t
+        expected[1, :, 0], expected[1, :, 1] = 4.0 * t, -1.0 * t
+    torch.testing.assert_close(out["ts_trajectory"], expected)
+    for key in ("m_trajectories", "mode_trajectories"):
+        torch.testing.assert_close(out[key], expected[:, None].expand(-1, 4, -1, -1))
+    with pytest.raises(ValueError, match="'motion_prior' = 'cv'"):
+        DeMoPlanner({**TINY, "motion_prior": "cv"})
+
+
 def test_overfits_a_fixed_batch():
     torch.manual_seed(0)
     planner = DeMoPlanner(TINY)

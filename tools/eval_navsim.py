@@ -26,8 +26,8 @@ from pathlib import Path
 
 from navsim_io.agents_basic import AGENT_FACTORIES, build_agent
 from navsim_io.config import ConfigError, dump_config, parse_tool_args, read_yaml
-from navsim_io.pipeline import (SPLIT_DEFAULTS, merged_sensor_config, open_split, prepare_cache,  # noqa: F401
-                                resolve_paths, run_command, ensure_synthetic_dataset)  # (tools/bench_pdm.py imports it from here)
+from navsim_io.pipeline import (SPLIT_DEFAULTS, drop_stale_results, file_key, merged_sensor_config,  # noqa: F401
+                                open_split, prepare_cache, resolve_paths, run_command, ensure_synthetic_dataset)  # (tools/bench_pdm.py imports it from here)
 
 DEFAULTS = {
     "mode": "eval",  # eval | cache | merge | submission
@@ -127,6 +127,8 @@ def run_eval(cfg: dict) -> int:
     results = {}
     for agent in agents:
         target = out_dir(cfg, paths, agent.name(), len(agents) > 1)
+        drop_stale_results(target, {"dataset": cache.dataset, "agent_config": cfg["agent_config"],
+                                    "weights": file_key(cfg["checkpoint"]) if cfg["checkpoint"] else None})
         results[agent.name()] = evaluate(agent, loader.tokens, loader, cache, target, metric=cfg["metric"],
                                          workers=int(cfg["workers"]), shard=shard, config=cfg,
                                          retry_failed=bool(cfg["retry_failed"]), progress=bool(cfg["progress"]))

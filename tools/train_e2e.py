@@ -40,8 +40,8 @@ from e2e.training import (TRAIN_DEFAULTS, dist_info, fit, init_runtime, load_che
 from navsim_io.agents_basic import build_agent as build_basic_agent
 from navsim_io.config import ConfigError, dump_config, merge, parse_tool_args, read_yaml
 from navsim_io.pdm.evaluation import evaluate, summary_table
-from navsim_io.pipeline import (SPLIT_DEFAULTS, feature_cache_root, merged_sensor_config, open_split, prepare_cache,
-                                resolve_paths, run_command)
+from navsim_io.pipeline import (SPLIT_DEFAULTS, drop_stale_results, feature_cache_root, merged_sensor_config,
+                                open_split, prepare_cache, resolve_paths, run_command)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 EMBEDDED_CONFIG = REPO_ROOT / "configs" / "demo_e2e_cpu.yaml"
@@ -154,19 +154,6 @@ def train_agent(cfg: dict, agent_cfg: dict, train_cfg: dict, experiment: Experim
                    "final_val_loss": epochs[-1].get("val_loss") if epochs else None}
 
 
-def _fresh_rows_for_weights(out_dir: Path, weights: dict | None) -> None:
-    """The evaluator resumes from the rows already in `out_dir`; rows scored with other weights (training went on
-    since) must not be reused, so they are removed when the recorded weights differ."""
-    marker = out_dir / "weights.json"
-    if weights is None:
-        return
-    if marker.is_file() and json.loads(marker.read_text()) != weights:
-        for stale in out_dir.glob("pdm_score*"):
-            stale.unlink()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    marker.write_text(json.dumps(weights) + "\n")
-
-
 def evaluate_agents(cfg: dict, agents: list, weights: dict, experiment: Experiment) -> dict:
     """PDM-score every agent on the test split through the evaluator; one output folder per agent.
 
@@ -178,7 +165,7 @@ def evaluate_agents(cfg: dict, agents: list, weights: dict, experiment: Experime
     results = {}
     for agent in agents:
         out_dir = experiment.dir / "eval" / agent.name()
-        _fresh_rows_for_weights(out_dir, weights.get(agent.name()))
+        drop_stale_results(out_dir, {"dataset": cache.dataset, "weights": weights.get(agent.name())})
         results[agent.name()] = evaluate(agent, loader.tokens, loader, cache, out_dir, metric=cfg["eval"]["metric"],
                                          workers=int(cfg["workers"]), config=cfg, progress=bool(cfg["progress"]))
     return {"results": results, "loader": loader}
