@@ -33,22 +33,34 @@ class Agent(Protocol):
     def compute_trajectory(self, agent_input: AgentInput, scene: Scene | None = None) -> Trajectory: ...
 
 
-class ConstantVelocityAgent:
-    """NAVSIM's baseline: drive straight ahead at the current speed, `[(k+1)·dt·|v|, 0, 0]`."""
+class _SensorlessAgent:
+    """Shared plumbing of the agents here: no sensors, nothing to initialise, a fixed output sampling."""
 
     requires_scene = False
+    agent_name = ""
 
     def __init__(self, trajectory_sampling: TrajectorySampling = DEFAULT_SAMPLING) -> None:
         self._sampling = trajectory_sampling
 
     def name(self) -> str:
-        return "constant_velocity"
+        return self.agent_name
 
     def initialize(self) -> None:
         pass
 
     def get_sensor_config(self) -> SensorConfig:
         return SensorConfig.build_no_sensors()
+
+    def _scene_or_error(self, scene: Scene | None) -> Scene:
+        if scene is None:
+            raise ValueError(f"{type(self).__name__} is privileged: compute_trajectory needs the scene")
+        return scene
+
+
+class ConstantVelocityAgent(_SensorlessAgent):
+    """NAVSIM's baseline: drive straight ahead at the current speed, `[(k+1)·dt·|v|, 0, 0]`."""
+
+    agent_name = "constant_velocity"
 
     def compute_trajectory(self, agent_input: AgentInput, scene: Scene | None = None) -> Trajectory:
         speed = float(np.linalg.norm(agent_input.ego_statuses[-1].ego_velocity))
@@ -58,54 +70,35 @@ class ConstantVelocityAgent:
         return Trajectory(poses, self._sampling)
 
 
-class HumanAgent:
+class HumanAgent(_SensorlessAgent):
     """Privileged log replay: the recorded future ego poses (NAVSIM's `scene.get_future_trajectory`)."""
 
     requires_scene = True
+    agent_name = "human"
 
     def __init__(self, trajectory_sampling: TrajectorySampling = DEFAULT_SAMPLING) -> None:
         if not np.isclose(trajectory_sampling.interval_length, NAVSIM_INTERVAL_LENGTH):
             raise ValueError(f"HumanAgent replays the {NAVSIM_INTERVAL_LENGTH} s log frames; got an interval of "
                              f"{trajectory_sampling.interval_length} s")
-        self._sampling = trajectory_sampling
-
-    def name(self) -> str:
-        return "human"
-
-    def initialize(self) -> None:
-        pass
-
-    def get_sensor_config(self) -> SensorConfig:
-        return SensorConfig.build_no_sensors()
+        super().__init__(trajectory_sampling)
 
     def compute_trajectory(self, agent_input: AgentInput, scene: Scene | None = None) -> Trajectory:
-        if scene is None:
-            raise ValueError("HumanAgent is privileged: compute_trajectory needs the scene")
-        return scene.get_future_trajectory(self._sampling.num_poses)
+        return self._scene_or_error(scene).get_future_trajectory(self._sampling.num_poses)
 
 
-class PDMClosedAgent:
+class PDMClosedAgent(_SensorlessAgent):
     """Privileged rule-based planner: PDM-Closed on the scene's GT boxes, map and route (the metric cache's
     reference for `metric`, whose scorer PDM-Closed uses to pick its proposal), resampled to the output sampling."""
 
     requires_scene = True
+    agent_name = "pdm_closed"
 
     def __init__(self, trajectory_sampling: TrajectorySampling = DEFAULT_SAMPLING, metric: str = "v1.1") -> None:
-        self._sampling = trajectory_sampling
+        super().__init__(trajectory_sampling)
         self._metric = metric
 
-    def name(self) -> str:
-        return "pdm_closed"
-
-    def initialize(self) -> None:
-        pass
-
-    def get_sensor_config(self) -> SensorConfig:
-        return SensorConfig.build_no_sensors()
-
     def compute_trajectory(self, agent_input: AgentInput, scene: Scene | None = None) -> Trajectory:
-        if scene is None:
-            raise ValueError("PDMClosedAgent is privileged: compute_trajectory needs the scene")
+        scene = self._scene_or_error(scene)
         from navsim_io.pdm.cache_builder import build_world  # map + planner code only when this agent is used
 
         world = build_world(scene, with_reference=True, metric=self._metric)

@@ -141,8 +141,7 @@ def bench_build(cfg: dict, metric: str) -> dict:
     paths = DatasetPaths.resolve(cfg["split"], data_root=cfg["data_root"], maps_root=cfg["maps_root"],
                                  splits_dir=cfg["splits_dir"])
     if paths.uses_default_data:
-        sys.path.insert(0, str(REPO / "tools"))
-        from eval_navsim import ensure_synthetic_dataset
+        from navsim_io.pipeline import ensure_synthetic_dataset
 
         ensure_synthetic_dataset(paths.data_root)
     data_split, scene_filter = read_split(paths.splits_dir, cfg["split"])

@@ -27,7 +27,7 @@ from pathlib import Path
 from navsim_io.agents_basic import AGENT_FACTORIES, build_agent
 from navsim_io.config import ConfigError, dump_config, parse_tool_args, read_yaml
 from navsim_io.pipeline import (SPLIT_DEFAULTS, drop_stale_results, file_key, merged_sensor_config,  # noqa: F401
-                                open_split, prepare_cache, resolve_paths, run_command, ensure_synthetic_dataset)  # (tools/bench_pdm.py imports it from here)
+                                open_split, prepare_cache, resolve_paths, run_command)
 
 DEFAULTS = {
     "mode": "eval",  # eval | cache | merge | submission
