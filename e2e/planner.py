@@ -44,7 +44,8 @@ PLANNER_DEFAULTS: dict = {
     "bev_channels": 64,  # channels of the encoder's bev_feature_map
     "status_dim": 8,
     "use_ego_query": True,  # add the encoder's decoded trajectory_query to F_ego
-    "ego_norm": False,  # LayerNorm on F_ego: the raw status (m/s, m/s^2, one-hot) and the ego query differ in scale
+    "ego_norm": False,
+    "ego_state_queries": False,  # add F_ego to the state queries too (the mode queries always get it)  # LayerNorm on F_ego: the raw status (m/s, m/s^2, one-hot) and the ego query differ in scale
     # Output parametrisation: "none" = waypoints regressed directly (the paper); "constant_velocity" = the heads
     # predict offsets from the constant-velocity rollout of the current ego velocity (an anchor prior, as
     # DiffusionDrive's anchors), so the network learns only the manoeuvre, not the speed it is told.
@@ -228,6 +229,8 @@ class DeMoPlanner(nn.Module):
         b, k, t = f_bev.shape[0], self.num_modes, self.num_poses
 
         q_s = self.time_mlp(self.times.to(f_bev.dtype))[None].expand(b, -1, -1)
+        if self.config["ego_state_queries"]:
+            q_s = q_s + f_ego
         for block in self.state_cross:
             q_s = block(q_s, context)
         q_s = self.state_mamba(q_s)

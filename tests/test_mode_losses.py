@@ -38,6 +38,21 @@ def test_loss_values_match_hand_computation_and_only_the_winner_is_regressed():
     assert modes.grad[0, [0, 2]].abs().sum() == 0 and modes.grad[0, 1].abs().sum() > 0
 
 
+def test_soft_score_targets_follow_the_mode_distances():
+    gt = _line()[None]
+    modes = torch.stack([_line(dy=3.0), _line(dy=0.5), _line(dy=1.0)])[None]  # mean distances 3.0, 0.5, 1.0
+    scores = torch.tensor([[0.3, -0.2, 1.0]])
+    soft = winner_take_all_loss(modes, scores, gt, temperature=0.5)
+    target = torch.softmax(torch.tensor([-6.0, -1.0, -2.0]), dim=0)  # -distance / 0.5
+    assert soft["cls"].item() == pytest.approx(-(target * torch.log_softmax(scores[0], 0)).sum().item())
+    assert soft["best"].tolist() == [1]  # regression still on the nearest mode alone
+    assert soft["reg"].item() == pytest.approx(winner_take_all_loss(modes, scores, gt)["reg"].item())
+    # A tiny temperature is the hard winner-take-all target.
+    hard = winner_take_all_loss(modes, scores, gt)
+    assert winner_take_all_loss(modes, scores, gt, temperature=1e-4)["cls"].item() == pytest.approx(
+        hard["cls"].item(), rel=1e-5)
+
+
 def test_planner_loss_weights_each_term():
     torch.manual_seed(0)
     gt = _line()[None].repeat(2, 1, 1)

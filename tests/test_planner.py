@@ -132,6 +132,21 @@ def test_heads_predict_offsets_from_the_motion_prior(prior):
         DeMoPlanner({**TINY, "motion_prior": "cv"})
 
 
+def test_ego_state_queries_condition_the_state_branch_on_the_status():
+    """Without context attention the state branch cannot see the status; with ego_state_queries it does."""
+    torch.manual_seed(0)
+    cfg = {**TINY, "state_cross_layers": 0}
+    enc, status = encoder_out(1), torch.zeros(1, 8)
+    moved = status.clone()
+    moved[0, 4] = 5.0
+    with torch.no_grad():
+        plain = DeMoPlanner(cfg).eval()
+        assert torch.equal(plain(enc, status)["ts_trajectory"], plain(enc, moved)["ts_trajectory"])
+        torch.manual_seed(0)
+        conditioned = DeMoPlanner({**cfg, "ego_state_queries": True}).eval()
+        assert not torch.allclose(conditioned(enc, status)["ts_trajectory"], conditioned(enc, moved)["ts_trajectory"])
+
+
 def test_overfits_a_fixed_batch():
     torch.manual_seed(0)
     planner = DeMoPlanner(TINY)

@@ -89,7 +89,7 @@ def defaults(agent_yaml: dict) -> dict:
         "eval": {
             "enabled": True,
             "metric": "v1.1",  # v1.1 (PDMS) | v2 (EPDMS)
-            "checkpoint": "best",  # best (lowest val loss) | last
+            "checkpoint": "best",  # best (by train.monitor) | last
             "max_scenes": None,
             "metric_cache": None,  # default <exp_root>/metric_cache/<dataset id>/<split>_<metric>
         },
