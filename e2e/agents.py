@@ -82,7 +82,8 @@ class AbstractAgent(nn.Module, ABC):
         return Trajectory(self.predict(agent_input)["trajectory"].numpy(), self._trajectory_sampling)
 
 
-def _load_if_given(agent: nn.Module, checkpoint_path: str | None) -> None:
+def load_if_given(agent: nn.Module, checkpoint_path: str | None) -> None:
+    """An agent's `initialize`: strict load of `checkpoint_path` when one is set (shared with DeMoE2EAgent)."""
     # Our checkpoints, NAVSIM's Lightning .ckpt ("agent." stripped) and bare state dicts; every key must match.
     if checkpoint_path:
         load_weights(agent, checkpoint_path, strict=True)
@@ -111,7 +112,7 @@ class TransfuserAgent(AbstractAgent):
         return "ltf" if self._config["latent"] else "transfuser"
 
     def initialize(self) -> None:
-        _load_if_given(self, self._checkpoint_path)
+        load_if_given(self, self._checkpoint_path)
 
     def get_sensor_config(self) -> SensorConfig:
         current = [3]  # NAVSIM [main]: the three front cameras (+ LiDAR unless latent) of history frame 3
@@ -164,7 +165,7 @@ class EgoStatusMLPAgent(AbstractAgent):
         return "ego_mlp"
 
     def initialize(self) -> None:
-        _load_if_given(self, self._checkpoint_path)
+        load_if_given(self, self._checkpoint_path)
 
     def get_sensor_config(self) -> SensorConfig:
         return SensorConfig.build_no_sensors()

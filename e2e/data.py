@@ -13,17 +13,17 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing
-import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
+from safetensors.torch import save
 from tqdm import tqdm
 
 from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder
+from navsim_io.fileio import atomic_write_bytes
 
 CACHE_FORMAT_VERSION = "1"
 SUFFIX = ".safetensors"
@@ -73,10 +73,7 @@ def _decode(value: torch.Tensor, codec: str) -> torch.Tensor:
 def write_entry(path: Path, tensors: dict[str, torch.Tensor], digest: str) -> None:
     """Write one builder's tensors atomically (temporary file + rename)."""
     stored, codecs = _encode(tensors)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    save_file(stored, str(tmp), metadata={"builder_hash": digest, "codecs": json.dumps(codecs)})
-    os.replace(tmp, path)
+    atomic_write_bytes(path, save(stored, metadata={"builder_hash": digest, "codecs": json.dumps(codecs)}))
 
 
 def entry_hash(path: Path) -> str | None:

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import torch
 
-from e2e.agents import AbstractAgent, register_agent
+from e2e.agents import AbstractAgent, load_if_given, register_agent
 from e2e.encoder import TransfuserEncoder, transfuser_config
 from e2e.features import (AbstractFeatureBuilder, AbstractTargetBuilder, TransfuserFeatureBuilder,
                           TransfuserTargetBuilder)
 from e2e.losses import agent_detection_loss, bev_semantic_loss
-from e2e.mode_losses import planner_loss, resolve_loss_config
+from e2e.mode_losses import LOSS_DEFAULTS, mode_distances, planner_loss, resolve_loss_config
 from e2e.planner import DeMoPlanner, resolve_planner_config
-from e2e.training import load_weights
 from navsim_io.scene import SensorConfig, TrajectorySampling
 
 # "train" is the training tool's section of the same YAML (tools/train_e2e.py pops it); accepted here so that the
@@ -38,8 +37,7 @@ def planning_errors(trajectory: torch.Tensor, target: torch.Tensor,
     error = torch.linalg.vector_norm(trajectory[..., :2] - target, dim=-1)
     errors = {"plan_ade": error.mean(), "plan_fde": error[:, -1].mean()}
     if mode_trajectories is not None:
-        mode_error = torch.linalg.vector_norm(mode_trajectories[..., :2] - target[:, None], dim=-1).mean(-1)
-        errors["min_ade"] = mode_error.min(dim=1).values.mean()
+        errors["min_ade"] = mode_distances(mode_trajectories, target).min(dim=1).values.mean()
     return errors
 
 
@@ -85,8 +83,7 @@ class DeMoE2EAgent(AbstractAgent):
         return "demo_e2e"
 
     def initialize(self) -> None:
-        if self._checkpoint_path:
-            load_weights(self, self._checkpoint_path, strict=True)
+        load_if_given(self, self._checkpoint_path)
 
     def get_sensor_config(self) -> SensorConfig:
         current = [3]  # as TransFuser: the three front cameras (+ LiDAR unless latent) of history frame 3
@@ -111,7 +108,7 @@ class DeMoE2EAgent(AbstractAgent):
         cfg = self._config["loss"]
         agent_class, agent_box = agent_detection_loss(targets, predictions, self._config["encoder"])
         bev = bev_semantic_loss(targets, predictions)
-        plan = planner_loss(predictions, targets["trajectory"], {k: cfg[k] for k in resolve_loss_config(None)})
+        plan = planner_loss(predictions, targets["trajectory"], {k: cfg[k] for k in LOSS_DEFAULTS})
         total = cfg["bev_weight"] * bev + cfg["agent_weight"] * (agent_class + agent_box) + plan.pop("loss")
         return {"loss": total, "bev_semantic": bev.detach(), "agent_class": agent_class.detach(),
                 "agent_box": agent_box.detach(), **plan,

@@ -14,7 +14,6 @@ Layout of `<exp_root>/<name>/`:
 from __future__ import annotations
 
 import json
-import os
 import platform
 import sys
 import time
@@ -24,6 +23,7 @@ from typing import Any, Mapping
 from navsim_io.config import dump_config
 from navsim_io.paths import DatasetPaths
 from navsim_io.pdm.evaluation import git_commit, package_versions
+from navsim_io.fileio import atomic_write_bytes
 
 # The model side of the stack, on top of the evaluator's stamp packages (navsim_io never imports torch, so it does
 # not list it); versions are read from package metadata, nothing is imported.
@@ -55,11 +55,8 @@ def run_metadata(metric_version: str | None = None, **extra: Any) -> dict[str, A
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """Write via a temporary file and os.replace, so a crash never leaves a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    """UTF-8 text via navsim_io's temporary file + os.replace, so a crash never leaves a half-written file."""
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 class Experiment:

@@ -44,8 +44,8 @@ PLANNER_DEFAULTS: dict = {
     "bev_channels": 64,  # channels of the encoder's bev_feature_map
     "status_dim": 8,
     "use_ego_query": True,  # add the encoder's decoded trajectory_query to F_ego
-    "ego_norm": False,
-    "ego_state_queries": False,  # add F_ego to the state queries too (the mode queries always get it)  # LayerNorm on F_ego: the raw status (m/s, m/s^2, one-hot) and the ego query differ in scale
+    "ego_norm": False,  # LayerNorm on F_ego: the raw status (m/s, m/s^2, one-hot) and the ego query differ in scale
+    "ego_state_queries": False,  # add F_ego to the state queries too (the mode queries always get it)
     # Output parametrisation: "none" = waypoints regressed directly (the paper); "constant_velocity" = the heads
     # predict offsets from the constant-velocity rollout of the current ego velocity (an anchor prior, as
     # DiffusionDrive's anchors), so the network learns only the manoeuvre, not the speed it is told.

@@ -39,6 +39,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from e2e.experiment import Experiment, run_metadata, write_text_atomic
 from navsim_io.config import ConfigError, merge
+from navsim_io.fileio import atomic_write
 
 CHECKPOINT_FORMAT = "demo-e2e-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -221,15 +222,8 @@ class ShardSampler(Sampler[int]):
 
 
 def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> None:
-    """torch.save to a temporary file in the same folder, then os.replace: readers never see a partial file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as handle:
-        torch.save(dict(state), handle)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    """torch.save, atomically and fsynced: readers never see a partial checkpoint."""
+    atomic_write(path, lambda handle: torch.save(dict(state), handle), fsync=True)
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -29,7 +29,7 @@ def absolute_to_relative_se2(origin, poses) -> np.ndarray:
     dx = poses[..., 0] - origin[0]
     dy = poses[..., 1] - origin[1]
     c, s = np.cos(origin[2]), np.sin(origin[2])
-    out = np.empty(np.broadcast_shapes(poses.shape), dtype=np.float64)
+    out = np.empty(poses.shape, dtype=np.float64)
     out[..., 0] = c * dx + s * dy
     out[..., 1] = -s * dx + c * dy
     out[..., 2] = wrap_angle(poses[..., 2] - origin[2])
@@ -134,8 +134,3 @@ def box_corners(x, y, heading, length, width) -> np.ndarray:
     cx = x[..., None] + c[..., None] * lx - s[..., None] * ly
     cy = y[..., None] + s[..., None] * lx + c[..., None] * ly
     return np.stack([cx, cy], axis=-1)
-
-
-def unwrap_headings(headings, axis: int = -1) -> np.ndarray:
-    """Remove 2*pi jumps along `axis` so that headings can be interpolated linearly."""
-    return np.unwrap(np.asarray(headings, dtype=np.float64), axis=axis)

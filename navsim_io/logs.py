@@ -23,7 +23,8 @@ from navsim_io.geometry import (
     rotation_matrix_from_quaternion,
     wrap_angle,
 )
-from navsim_io.sensors import CameraCalibration, atomic_write_bytes
+from navsim_io.fileio import atomic_write_bytes
+from navsim_io.sensors import CameraCalibration
 
 CAMERA_CHANNELS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 LIDAR_CHANNEL = "MergedPointCloud"  # sensor_blobs sub-folder of the merged point clouds
@@ -159,15 +160,17 @@ def _check_cams(v, strict):
     return None
 
 
+_ANN_ARRAYS = {"gt_boxes": _array_checker((None, 7), "f", "float64"),
+               "gt_velocity_3d": _array_checker((None, 3), "f", "float64")}
+
+
 def _check_anns(v, strict):
     if not isinstance(v, dict):
         return None, f"expected dict, got {_describe(v)}"
     for key in ("gt_boxes", "gt_names", "gt_velocity_3d", "instance_tokens", "track_tokens"):
         if key not in v:
             return f"anns.{key}", "is missing"
-    checks = {"gt_boxes": _array_checker((None, 7), "f", "float64"),
-              "gt_velocity_3d": _array_checker((None, 3), "f", "float64")}
-    for key, checker in checks.items():
+    for key, checker in _ANN_ARRAYS.items():
         problem = checker(v[key], strict)
         if problem:
             return f"anns.{key}", problem

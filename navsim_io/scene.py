@@ -74,6 +74,16 @@ class Trajectory:
 
 # ----------------------------------------------------------------------------------------------------- sensors
 
+def _read_blob(reader, path: Path, what: str, token: str, channel: str, format_error: type[ValueError]):
+    """Read one sensor blob; errors name file, token and channel (a missing file becomes SensorFileError)."""
+    try:
+        return reader(path)
+    except FileNotFoundError:
+        raise SensorFileError(f"{path}: missing {what} (token {token}, channel {channel})") from None
+    except format_error as exc:
+        raise format_error(f"token {token}, channel {channel}: {exc}") from None
+
+
 @dataclass
 class Camera:
     """One camera at one frame; every field is None when the SensorConfig did not request it."""
@@ -109,13 +119,7 @@ class Cameras:
                 continue
             cam = camera_dict[channel]
             image_path = Path(sensor_blobs_path) / cam["data_path"]
-            try:
-                image = read_jpeg(image_path)
-            except FileNotFoundError:
-                raise SensorFileError(f"{image_path}: missing camera image (token {token}, channel {channel})") \
-                    from None
-            except ValueError as exc:
-                raise ValueError(f"token {token}, channel {channel}: {exc}") from None
+            image = _read_blob(read_jpeg, image_path, "camera image", token, channel, ValueError)
             out[name] = Camera(image=image, sensor2lidar_rotation=cam["sensor2lidar_rotation"],
                                sensor2lidar_translation=cam["sensor2lidar_translation"],
                                intrinsics=cam["cam_intrinsic"], distortion=cam["distortion"],
@@ -135,13 +139,7 @@ class Lidar:
         if "lidar_pc" not in sensor_names:
             return cls()
         full_path = Path(sensor_blobs_path) / lidar_path
-        try:
-            points = read_pcd(full_path)
-        except FileNotFoundError:
-            raise SensorFileError(f"{full_path}: missing point cloud (token {token}, channel {LIDAR_CHANNEL})") \
-                from None
-        except PCDFormatError as exc:
-            raise PCDFormatError(f"token {token}, channel {LIDAR_CHANNEL}: {exc}") from None
+        points = _read_blob(read_pcd, full_path, "point cloud", token, LIDAR_CHANNEL, PCDFormatError)
         return cls(lidar_pc=points, lidar_path=Path(lidar_path))
 
 

@@ -11,12 +11,13 @@ navsim_format.md §2.2 and §7.1), so projecting ego-frame points is p_cam = R^T
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from navsim_io.fileio import atomic_write_bytes
 
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "lidar_info")
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8",
@@ -31,16 +32,6 @@ class PCDFormatError(ValueError):
 
 class SensorFileError(FileNotFoundError):
     """A sensor blob referenced by a log is missing or unreadable; the message names file, token and channel."""
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file + rename so an interrupted job never leaves a half-written blob."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------------------------------- cameras

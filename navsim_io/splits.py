@@ -19,7 +19,7 @@ from pathlib import Path
 import yaml
 
 from navsim_io.scene import SceneFilter
-from navsim_io.sensors import atomic_write_bytes
+from navsim_io.fileio import atomic_write_bytes
 
 SCENE_FILTER_TARGET = "navsim.common.dataclasses.SceneFilter"
 _STRING_LISTS = {"log_names", "tokens", "synthetic_scene_tokens", "reactive_synthetic_initial_tokens",

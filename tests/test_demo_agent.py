@@ -5,6 +5,7 @@ import torch
 
 from e2e.agents import build_agent
 from e2e.demo_agent import DeMoE2EAgent, planning_errors
+from test_encoder import one_torch_thread  # noqa: F401 (autouse fixture)
 
 ENCODER = {"camera_width": 128, "camera_height": 32, "pixels_per_meter": 1.0, "backbone_channels": [8, 8, 16, 16],
            "backbone_stem_width": 8, "backbone_depths": [1, 1, 1, 1], "n_head": 2, "d_model": 32, "tf_d_ffn": 64,
@@ -15,14 +16,6 @@ PLANNER = {"d_model": 32, "num_modes": 3, "num_heads": 4, "ffn_dim": 64, "state_
            "deform_heads": 4, "deform_points": 2, "d_state": 4, "bev_channels": 16}
 CONFIG = {"agent": "demo_e2e", "encoder": ENCODER, "planner": PLANNER,
           "loss": {"bev_weight": 2.0, "agent_weight": 0.5, "final_weight": 3.0}}
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def _batch(b=2):

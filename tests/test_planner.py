@@ -7,19 +7,11 @@ import torch
 
 from e2e.mode_losses import planner_loss
 from e2e.planner import DeMoPlanner
+from test_encoder import one_torch_thread  # noqa: F401 (autouse fixture)
 
 TINY = {"d_model": 32, "num_modes": 4, "num_poses": 8, "num_heads": 4, "ffn_dim": 64, "dropout": 0.0,
         "state_cross_layers": 1, "state_mamba_layers": 1, "mode_cross_layers": 1, "mode_self_layers": 1,
         "hybrid_layers": 2, "deform_heads": 4, "deform_points": 2, "d_state": 4}
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: one thread avoids oversubscribing the shared CPUs (much faster here than two)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def encoder_out(batch, c=32, bev=16, seed=0):

@@ -75,27 +75,24 @@ class _Table:
         self.fids = layer.fids
         self.geometries = layer.require_geometries()
         self.row = {fid: index for index, fid in enumerate(layer.fids)}
-
         self._columns: dict[tuple, list] = {}
 
-    def ids(self, column: str, required: bool = True) -> list[str | None]:
-        """An id column as strings (memoized: objects read single rows of it)."""
-        key = ("id", column, required)
+    def _column(self, read, column: str, *args) -> list:
+        """A column parsed once (memoized: objects read single rows of it)."""
+        key = (read.__name__, column, *args)
         if key not in self._columns:
-            self._columns[key] = self.layer.id_column(column, required)
+            self._columns[key] = read(column, *args)
         return self._columns[key]
+
+    def ids(self, column: str, required: bool = True) -> list[str | None]:
+        """An id column as strings."""
+        return self._column(self.layer.id_column, column, required)
 
     def floats(self, column: str) -> list[float | None]:
-        key = ("float", column)
-        if key not in self._columns:
-            self._columns[key] = self.layer.float_column(column)
-        return self._columns[key]
+        return self._column(self.layer.float_column, column)
 
     def texts(self, column: str) -> list[str | None]:
-        key = ("text", column)
-        if key not in self._columns:
-            self._columns[key] = self.layer.text_column(column)
-        return self._columns[key]
+        return self._column(self.layer.text_column, column)
 
     @cached_property
     def tree(self) -> shapely.STRtree:

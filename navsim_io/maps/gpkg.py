@@ -65,11 +65,6 @@ def wkb_offset(blob: bytes) -> int:
     return offset
 
 
-def decode_geometry(blob: bytes):
-    """One GeoPackage blob -> shapely geometry."""
-    return shapely.from_wkb(bytes(blob[wkb_offset(blob):]))
-
-
 @dataclass
 class GpkgLayer:
     """One feature table, reprojected: string fids, shapely geometries (None for NULL), raw column values."""

@@ -76,12 +76,6 @@ class LayerSchema:
     geometry_type: str  # GeoPackage geometry_type_name
     columns: tuple[Column, ...]
 
-    def column(self, name: str) -> Column | None:
-        for column in self.columns:
-            if column.name == name:
-                return column
-        return None
-
 
 _INT, _REAL, _TEXT = "INTEGER", "REAL", "TEXT"
 

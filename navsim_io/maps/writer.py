@@ -124,7 +124,6 @@ def write_maps_root(maps_root, maps: dict[str, dict[str, list[dict]]], version: 
     for location in MAP_LOCATIONS:
         epsg = crs_epsg if crs_epsg is not None else LOCATION_UTM_EPSG[location]
         gpkg_path = root / location / version / "map.gpkg"
-        gpkg_path.parent.mkdir(parents=True, exist_ok=True)
         if location in by_location:
             write_gpkg(gpkg_path, by_location[location], crs_epsg=epsg)
         else:

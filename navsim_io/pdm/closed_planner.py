@@ -21,7 +21,7 @@ from navsim_io.geometry import box_corners, wrap_angle
 from navsim_io.pdm import ego, idm, metrics, metrics_v2
 from navsim_io.pdm.comfort import is_comfortable
 from navsim_io.pdm.observation import Observation
-from navsim_io.pdm.scorer import scene_context
+from navsim_io.pdm.scorer import multiplier, scene_context, weighted_score
 from navsim_io.pdm.simulation import simulate
 from navsim_io.pdm.world import AGENT_TYPES, PDMWorld, STATE_VX
 
@@ -360,18 +360,19 @@ def score_internal(world: PDMWorld, states: np.ndarray, obs: PlannerObservation,
     ttc, _ = metrics.time_to_collision(states, coords, scoring_obs, areas,
                                        metrics.ttc_start_steps(metric, states.shape[1]), obs.collided)
     raw = metrics.raw_progress(coords, centerline)
-    if not v2:
-        prod = nc * dac
-        ep = metrics.ego_progress_v11(raw, prod, np.max(raw * prod))
-        comfort = is_comfortable(states, "v1.1")
-        return prod * (5 * ep + 5 * ttc + 2 * comfort) / 12
-    ddc = metrics.driving_direction_compliance(coords, areas, True)
-    red = [(p, np.ones(states.shape[1], bool)) for p in obs.red_polygons]
-    tlc = metrics_v2.traffic_light_compliance(coords, red)
-    lk = metrics_v2.lane_keeping(coords, areas, centerline)
-    prod = nc * dac * ddc * tlc
-    ep = metrics.ego_progress_v2(raw, prod, np.max(raw * prod))
-    return prod * (5 * ep + 5 * ttc + 2 * lk + 2 * 1.0) / 14
+    sub = {"no_at_fault_collisions": nc, "drivable_area_compliance": dac, "time_to_collision_within_bound": ttc}
+    if v2:
+        red = [(p, np.ones(states.shape[1], bool)) for p in obs.red_polygons]
+        sub["driving_direction_compliance"] = metrics.driving_direction_compliance(coords, areas, True)
+        sub["traffic_light_compliance"] = metrics_v2.traffic_light_compliance(coords, red)
+        sub["lane_keeping"] = metrics_v2.lane_keeping(coords, areas, centerline)
+        sub["history_comfort"] = np.ones(len(states))
+    else:
+        sub["comfort"] = is_comfortable(states, "v1.1")
+    prod = multiplier(sub, metric)
+    ego_progress = metrics.ego_progress_v2 if v2 else metrics.ego_progress_v11
+    sub["ego_progress"] = ego_progress(raw, prod, np.max(raw * prod))
+    return weighted_score(sub, metric)
 
 
 def plan(world: PDMWorld, metric: str = "v1.1") -> tuple[np.ndarray, np.ndarray]:

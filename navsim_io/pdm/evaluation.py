@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import math
 import multiprocessing
@@ -36,6 +37,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from navsim_io.fileio import atomic_write, atomic_write_bytes
 from navsim_io.pdm.comfort import EC_MAX_INTERVAL_S, two_frame_extended_comfort
 from navsim_io.pdm.metric_cache import MetricCache, cache_version
 from navsim_io.pdm.scorer import extended_score, score_and_simulate
@@ -147,6 +149,13 @@ def _parse_row(raw: dict, metric: str) -> dict:
     return row
 
 
+def _write_csv(path: Path, lines: Iterable[list]) -> None:
+    """A whole CSV via a temporary file + os.replace, so a kill never leaves a half-written file."""
+    text = io.StringIO(newline="")
+    csv.writer(text).writerows(lines)
+    atomic_write_bytes(path, text.getvalue().encode())
+
+
 class RowLog:
     """The working CSV of a run: one line per finished token, flushed at once, read back to resume."""
 
@@ -177,13 +186,7 @@ class RowLog:
         return rows
 
     def _rewrite(self, rows: Iterable[dict]) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(self.header)
-            for row in rows:
-                writer.writerow([_format(row[c]) for c in self.header])
-        os.replace(tmp, self.path)
+        _write_csv(self.path, [self.header, *([_format(row[c]) for c in self.header] for row in rows)])
 
     def reset(self, rows: Iterable[dict]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -210,11 +213,8 @@ class StateStore:
         return self.root / f"{token}.npy"
 
     def save(self, token: str, states: np.ndarray) -> None:
-        self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.root / f".{token}.npy.tmp"
-        with open(tmp, "wb") as fh:
-            np.save(fh, np.asarray(states, dtype=np.float64), allow_pickle=False)
-        os.replace(tmp, self._path(token))
+        atomic_write(self._path(token), lambda fh: np.save(fh, np.asarray(states, dtype=np.float64),
+                                                            allow_pickle=False))
 
     def __contains__(self, token: str) -> bool:
         return self._path(token).is_file()
@@ -288,13 +288,8 @@ def write_score_csv(path: Path, rows: Sequence[dict], metric: str) -> dict:
     avg = average_row(rows, metric)
     columns = ["token", "valid", *metric_columns(metric)]
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["", *columns])
-        for index, row in enumerate([*rows, avg]):
-            writer.writerow([index, *(_format(row[c]) for c in columns)])
-    os.replace(tmp, path)
+    lines = ([index, *(_format(row[c]) for c in columns)] for index, row in enumerate([*rows, avg]))
+    _write_csv(path, [["", *columns], *lines])
     return avg
 
 
@@ -310,11 +305,7 @@ def read_score_csv(path: str | Path, metric: str) -> tuple[list[dict], dict]:
 
 def write_failures(path: Path, rows: Sequence[dict]) -> None:
     failed = sorted((r for r in rows if not r["valid"]), key=lambda r: r["token"])
-    with open(path, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["token", "error"])
-        for row in failed:
-            writer.writerow([row["token"], row["error"]])
+    _write_csv(path, [["token", "error"], *([row["token"], row["error"]] for row in failed)])
 
 
 # ------------------------------------------------------------------------------------------------ stamps
@@ -462,7 +453,7 @@ def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out
                                   f"Use another out= directory (or delete that one) instead of mixing results")
     out_dir.mkdir(parents=True, exist_ok=True)
     stamp = run_stamp(metric, config, identity=identity, started=time.strftime("%Y-%m-%d %H:%M:%S"))
-    stamp_path.write_text(json.dumps(stamp, indent=1, default=str))
+    atomic_write_bytes(stamp_path, json.dumps(stamp, indent=1, default=str).encode())
 
     todo_all = shard_tokens(tokens, shard)
     log = RowLog(out_dir / f"{stem}.rows.csv", metric)
@@ -525,7 +516,7 @@ def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out
               "failed": sum(not r["valid"] for r in final_rows), "resumed": resumed}
     stamp.update(finished=time.strftime("%Y-%m-%d %H:%M:%S"), seconds=round(seconds, 3), counts=counts,
                  average={c: avg[c] for c in metric_columns(metric)})
-    stamp_path.write_text(json.dumps(stamp, indent=1, default=str))
+    atomic_write_bytes(stamp_path, json.dumps(stamp, indent=1, default=str).encode())
     return EvaluationResult(final_rows, avg, csv_path, failures_path, stamp_path, metric, seconds, resumed, counts)
 
 
@@ -611,7 +602,7 @@ def merge_shards(out_dir: str | Path, metric: str | None = None) -> EvaluationRe
                       merged_from=[p.name for p in stamps], shard_git_commits=sorted(commits), counts=counts,
                       average={c: avg[c] for c in metric_columns(shard_metric)},
                       finished=time.strftime("%Y-%m-%d %H:%M:%S"))
-    stamp_path.write_text(json.dumps(stamp, indent=1, default=str))
+    atomic_write_bytes(stamp_path, json.dumps(stamp, indent=1, default=str).encode())
     return EvaluationResult(sorted(merged, key=lambda r: r["token"]), avg, csv_path, failures_path, stamp_path,
                             shard_metric, counts=counts)
 

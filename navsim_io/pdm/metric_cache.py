@@ -19,7 +19,6 @@ import functools
 import hashlib
 import importlib
 import json
-import os
 import typing
 from pathlib import Path
 from typing import Any, Iterable
@@ -28,6 +27,7 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from navsim_io.fileio import atomic_write, atomic_write_bytes
 from navsim_io.pdm.world import PDMWorld
 
 CACHE_FORMAT = 2  # bump when the file layout or what the cache builder puts into a world changes
@@ -224,15 +224,7 @@ def save_world(path: str | Path, world: PDMWorld, log_name: str = "", metric: st
     meta = {"version": cache_version(), "metric": metric, "dataset": dataset, "token": world.token,
             "log_name": log_name, "world": tree}
     arrays = {META_KEY: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), BLOB_KEY: encoder.blob()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
     return path
 
 
@@ -365,15 +357,13 @@ class MetricCache:
         merged = {t: e for t, e in self.build_failures().items() if t not in attempted}
         merged.update(failed)
         self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.root / f".{FAILURES_FILE}.tmp"
-        tmp.write_text(json.dumps(merged, indent=1, sort_keys=True))
-        os.replace(tmp, self.root / FAILURES_FILE)
+        text = json.dumps(merged, indent=1, sort_keys=True)
+        atomic_write_bytes(self.root / FAILURES_FILE, text.encode())
 
     def write_info(self, info: dict) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.root / f".{INFO_FILE}.tmp"
-        tmp.write_text(json.dumps({"version": cache_version(), **info}, indent=1, default=str))
-        os.replace(tmp, self.root / INFO_FILE)
+        text = json.dumps({"version": cache_version(), **info}, indent=1, default=str)
+        atomic_write_bytes(self.root / INFO_FILE, text.encode())
 
 
 def missing_tokens(cache: MetricCache, tokens: Iterable[str]) -> list[str]:

@@ -54,7 +54,8 @@ def ego_areas(states: np.ndarray, coords: np.ndarray, drivable_map: DrivableMap,
     lanes_hit = lanes.any(axis=2)
     multiple = (lanes_hit.sum(-1) > 1) & ~(lanes.all(axis=2).any(-1))
     non_drivable = ~drivable_map.covered(corners, drivable_map.drivable).all(-1)
-    route = np.array([lid in set(route_lane_ids) for lid in drivable_map.ids], dtype=bool) & drivable_map.lanes
+    route_ids = set(route_lane_ids)
+    route = np.array([lid in route_ids for lid in drivable_map.ids], dtype=bool) & drivable_map.lanes
     oncoming = ~drivable_map.covered(centre, route)
     center_in_intersection = drivable_map.in_intersection(centre)
     rear_axle = drivable_map.in_intersection(states[..., :2])

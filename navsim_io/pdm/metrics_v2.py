@@ -10,13 +10,13 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from navsim_io.geometry import wrap_angle
 from navsim_io.pdm import ego
 from navsim_io.pdm.comfort import is_comfortable
 from navsim_io.pdm.drivable_map import DrivableMap
 from navsim_io.pdm.observation import Observation
 from navsim_io.pdm.overlap import convex_intersects
-from navsim_io.pdm.world import PDMWorld, STATE_HEADING
+from navsim_io.pdm.trajectory import interpolate_states_us
+from navsim_io.pdm.world import PDMWorld
 
 LANE_KEEPING_DEVIATION_M = 0.5
 LANE_KEEPING_STEPS = int(np.ceil(2.0 / 0.1))
@@ -97,13 +97,7 @@ def history_states(world: PDMWorld) -> np.ndarray | None:
     order = np.argsort(times_us)
     times_us, states = times_us[order], states[order]
     sample_us = np.arange(times_us[0], times_us[-1], HISTORY_STEP_US, dtype=np.int64)[:-1]
-    hi = np.clip(np.searchsorted(times_us, sample_us, side="right"), 1, len(times_us) - 1)
-    lo = hi - 1
-    frac = ((sample_us - times_us[lo]) / (times_us[hi] - times_us[lo]))[:, None]
-    values = states.copy()
-    values[:, STATE_HEADING] = np.unwrap(states[:, STATE_HEADING])
-    out = values[lo] + (values[hi] - values[lo]) * frac
-    out[:, STATE_HEADING] = wrap_angle(out[:, STATE_HEADING])
+    out = interpolate_states_us(times_us, states, sample_us)
     out[:, 7:] = 0.0  # steering, steering rate, yaw rate, yaw acceleration: zero in logged EgoStates
     return out
 

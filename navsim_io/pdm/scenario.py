@@ -72,7 +72,7 @@ def _state(path, field, d: dict, frame: str) -> np.ndarray:
     return state
 
 
-def _local_trajectory(path, data, field, ego_pose) -> tuple[np.ndarray, float]:
+def _local_trajectory(path, data, field) -> tuple[np.ndarray, float]:
     poses = _array(path, field, data[field], 3)
     interval = _number(path, f"{field}_interval_s", data.get(f"{field}_interval_s", 0.5))
     if interval <= 0:
@@ -151,18 +151,18 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         raise _err(path, "ego.velocity_frame", f"must be 'body' or 'global', got {frame!r}")
     ego_state = _state(path, "ego", data["ego"], frame)
     timestamp = int(_number(path, "ego.timestamp_us", data["ego"].get("timestamp_us", 0)))
-    candidate, candidate_interval = _local_trajectory(path, data, "candidate", ego_state)
+    candidate, candidate_interval = _local_trajectory(path, data, "candidate")
     polygons, centerline, route, speed = _map(path, data["map"])
 
     reference_poses = reference_times = None
     if "reference" in data:
-        local, interval = _local_trajectory(path, data, "reference", ego_state)
+        local, interval = _local_trajectory(path, data, "reference")
         reference_poses = np.concatenate([ego_state[None, :3], relative_to_absolute_se2(ego_state[:3], local)])
         reference_times = np.concatenate([[0.0], pose_times_s(len(local), interval)])
 
     human = human_interval = None
     if "human" in data:
-        human, human_interval = _local_trajectory(path, data, "human", ego_state)
+        human, human_interval = _local_trajectory(path, data, "human")
 
     history_times = history = None
     if data.get("ego_history"):

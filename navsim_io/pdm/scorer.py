@@ -171,7 +171,7 @@ def _human_sub_scores(world: PDMWorld, ctx: SceneContext) -> dict:
         poses = local_to_reference_poses(world.ego_state, validate_proposals(world.human_poses, "human"),
                                          world.human_interval_s)
         sub = _sub_scores(world, ctx, rollout(world, poses, ctx), history_comfort=False)
-        sub["ego_progress"] = _ego_progress(sub, sub["progress_raw_m"] * multiplier(sub, ctx.metric), ctx.metric)
+        sub["ego_progress"] = _ego_progress(sub, _reference_masked_progress(sub, ctx.metric), ctx.metric)
         world.cache[key] = sub
     return world.cache[key]
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import copyreg
 import io
 import math
-import os
 import pickle
 import re
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from navsim_io.scene import Trajectory, TrajectorySampling
+from navsim_io.fileio import atomic_write_bytes
 
 try:  # numpy >= 2 moved the array pickling helper; submissions still name the numpy-1 path
     from numpy._core.multiarray import _reconstruct as _np_reconstruct
@@ -146,10 +146,7 @@ def write_submission(path: str | Path, info: SubmissionInfo, predictions: Mappin
     validate_submission(info, predictions, split_tokens)
     data = dumps_submission(info, {t: predictions[t] for t in split_tokens})
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, data)
     return path
 
 

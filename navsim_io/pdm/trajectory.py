@@ -30,12 +30,18 @@ def interpolate_poses(times_s: np.ndarray, poses: np.ndarray, sample_times_s: np
     if np.any(np.diff(times_us) <= 0):
         raise ValueError("pose times must be strictly increasing")
     sample_us = np.clip(np.round(np.asarray(sample_times_s) * 1e6).astype(np.int64), times_us[0], times_us[-1])
+    return interpolate_states_us(times_us, poses, sample_us)
+
+
+def interpolate_states_us(times_us: np.ndarray, states: np.ndarray, sample_us: np.ndarray) -> np.ndarray:
+    """Linear interpolation of states (..., M, D) (heading in column 2) given at sorted integer-microsecond
+    `times_us` (M,) at `sample_us` inside their span; the heading is unwrapped over M and wrapped back."""
     hi = np.clip(np.searchsorted(times_us, sample_us, side="right"), 1, len(times_us) - 1)
     lo = hi - 1
     frac = (sample_us - times_us[lo]) / (times_us[hi] - times_us[lo])
-    values = poses.copy()
-    values[..., 2] = np.unwrap(poses[..., 2], axis=-1)
-    out = values[:, lo] + (values[:, hi] - values[:, lo]) * frac[None, :, None]
+    values = states.copy()
+    values[..., 2] = np.unwrap(states[..., 2], axis=-1)
+    out = values[..., lo, :] + (values[..., hi, :] - values[..., lo, :]) * frac[:, None]
     out[..., 2] = wrap_angle(out[..., 2])
     return out
 

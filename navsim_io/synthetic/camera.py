@@ -13,6 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from navsim_io.geometry import relative_to_absolute_points
 from navsim_io.logs import CAMERA_CHANNELS
 from navsim_io.sensors import CameraCalibration
 from navsim_io.synthetic.ground import SURFACE_RGB, GroundRaster
@@ -152,10 +153,7 @@ class CameraRenderer:
         """RGB uint8 (H, W, 3) image seen from the ego at global rear-axle pose `ego_pose`."""
         h, w = self.hw
         img = self.background.copy()
-        c, s = np.cos(ego_pose[2]), np.sin(ego_pose[2])
-        gx = ego_pose[0] + c * self.ground_xy[:, 0] - s * self.ground_xy[:, 1]
-        gy = ego_pose[1] + s * self.ground_xy[:, 0] + c * self.ground_xy[:, 1]
-        surface = _SURFACE_F32[self.ground.lookup(np.stack([gx, gy], axis=-1))]
+        surface = _SURFACE_F32[self.ground.lookup(relative_to_absolute_points(ego_pose, self.ground_xy))]
         surface *= self.clear
         surface += self.haze
         img[self.ground_index] = surface.astype(np.uint8)

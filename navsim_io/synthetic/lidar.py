@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from navsim_io.geometry import relative_to_absolute_points, wrap_angle
 from navsim_io.synthetic.ground import SURFACE_INTENSITY, GroundRaster
 from navsim_io.synthetic.scenery import CATEGORY_INTENSITY, BoxPart
 
@@ -102,8 +103,7 @@ class LidarScanner:
                 sel = np.arange(len(self.dirs))
             else:
                 half = np.arcsin(radius / dist) + step
-                dev = np.abs(np.arctan2(np.sin(self.azimuth - np.arctan2(rel[1], rel[0])),
-                                        np.cos(self.azimuth - np.arctan2(rel[1], rel[0]))))
+                dev = np.abs(wrap_angle(self.azimuth - np.arctan2(rel[1], rel[0])))
                 sel = np.nonzero(dev <= half)[0]
             if len(sel) == 0:
                 continue
@@ -129,10 +129,8 @@ class LidarScanner:
             intensity[sel] = cats[which[sel]]
         ground_hit = keep & ~box_hit
         if np.any(ground_hit):
-            c, s = np.cos(ego_pose[2]), np.sin(ego_pose[2])
-            gx = ego_pose[0] + c * pts[ground_hit, 0] - s * pts[ground_hit, 1]
-            gy = ego_pose[1] + s * pts[ground_hit, 0] + c * pts[ground_hit, 1]
-            intensity[ground_hit] = SURFACE_INTENSITY[self.ground.lookup(np.stack([gx, gy], axis=-1))]
+            global_xy = relative_to_absolute_points(ego_pose, pts[ground_hit, :2])
+            intensity[ground_hit] = SURFACE_INTENSITY[self.ground.lookup(global_xy)]
         intensity = np.clip(intensity * rng.uniform(0.85, 1.15, size=len(t)), 0, 255)
         out = np.stack([pts[:, 0], pts[:, 1], pts[:, 2], intensity, self.ring, self.sector], axis=0)[:, keep]
         return out.astype(np.float32)

@@ -27,7 +27,8 @@ from navsim_io.geometry import absolute_to_relative_se2, rotate_vectors
 from navsim_io.logs import CAMERA_CHANNELS, LIDAR_CHANNEL, link_frames, make_frame, write_log
 from navsim_io.maps.writer import write_maps_root
 from navsim_io.scene import SceneFilter
-from navsim_io.sensors import atomic_write_bytes, write_jpeg, write_pcd
+from navsim_io.fileio import atomic_write_bytes
+from navsim_io.sensors import write_jpeg, write_pcd
 from navsim_io.splits import write_split
 from navsim_io.synthetic.camera import CameraRenderer, PreparedParts, camera_rig
 from navsim_io.synthetic.commands import driving_command
