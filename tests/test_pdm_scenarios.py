@@ -26,10 +26,10 @@ CONTINUOUS = ("ego_progress", "score")
 _WORLDS: dict = {}
 
 
-def _scenario(name):
-    if name not in _WORLDS:
-        _WORLDS[name] = load_scenario(DATA / f"{name}.json")
-    return _WORLDS[name]
+def _scenario(name, metric):
+    if (name, metric) not in _WORLDS:
+        _WORLDS[name, metric] = load_scenario(DATA / f"{name}.json", metric)
+    return _WORLDS[name, metric]
 
 
 def _cases():
@@ -39,7 +39,7 @@ def _cases():
 
 
 def test_scenarios_present():
-    assert len(SCENARIOS) == 36
+    assert len(SCENARIOS) == 38
     for name in SCENARIOS:
         for metric in ("v1.1", "v2"):
             assert (DATA / "expected" / f"{name}.{metric}.json").exists()
@@ -48,7 +48,7 @@ def test_scenarios_present():
 @pytest.mark.parametrize("name, metric", list(_cases()))
 def test_scenario_matches_official(name, metric):
     expected = json.loads((DATA / "expected" / f"{name}.{metric}.json").read_text())
-    sc = _scenario(name)
+    sc = _scenario(name, metric)
     got = score_proposals(sc.world, sc.candidate[None], metric, sc.candidate_interval_s)[0]
     mismatches = [f"{k}: got {got[k]} expected {expected[k]}" for k in DISCRETE[metric] if got[k] != expected[k]]
     mismatches += [f"{k}: got {got[k]:.6f} expected {expected[k]:.6f}" for k in CONTINUOUS

@@ -61,7 +61,7 @@ def bench_scoring(scenario_dir: Path, metric: str, repeats: int) -> dict:
     from navsim_io.pdm.scenario import load_scenario
     from navsim_io.pdm.scorer import score_proposals
 
-    scenarios = [load_scenario(p) for p in sorted(scenario_dir.glob("*.json"))]
+    scenarios = [load_scenario(p, metric) for p in sorted(scenario_dir.glob("*.json"))]
     with_ref = [s for s in scenarios if s.world.reference_poses is not None]
     without_ref = [s for s in scenarios if s.world.reference_poses is None]
     out = {"scenes": len(with_ref)}
@@ -108,7 +108,7 @@ def bench_proposals(scenario_dir: Path, metric: str, repeats: int, count: int, s
     from navsim_io.pdm.scenario import load_scenario
     from navsim_io.pdm.scorer import score_proposals
 
-    scenario = next(s for s in (load_scenario(p) for p in sorted(scenario_dir.glob("*.json")))
+    scenario = next(s for s in (load_scenario(p, metric) for p in sorted(scenario_dir.glob("*.json")))
                     if s.world.reference_poses is not None)
     rng = np.random.default_rng(seed)
     n = len(scenario.candidate)

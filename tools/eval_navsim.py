@@ -60,7 +60,7 @@ def run_scenarios(path: str, metric: str) -> int:
     failures = 0
     for file in _scenario_files(Path(path)):
         try:
-            scenario = load_scenario(file)
+            scenario = load_scenario(file, metric)
             scores = score_proposals(scenario.world, scenario.candidate[None], metric=metric,
                                      interval_s=scenario.candidate_interval_s)[0]
             line = {"file": file.name, **scores}

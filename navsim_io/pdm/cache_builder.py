@@ -15,31 +15,25 @@ interrupted build resumes) and records every token that could not be built, with
 
 from __future__ import annotations
 
-import heapq
 import time
-from collections import deque
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import shapely
 
 from navsim_io.geometry import relative_to_absolute_points, rotate_vectors, wrap_angle
 from navsim_io.maps.layers import SemanticMapLayer
-from navsim_io.pdm.ego import REAR_AXLE_TO_CENTER, footprint_coords
+from navsim_io.pdm.ego import REAR_AXLE_TO_CENTER
 from navsim_io.pdm.evaluation import process_pool_context
 from navsim_io.pdm.metric_cache import MetricCache, save_world
+from navsim_io.pdm.route import correct_route, dijkstra_centerline, load_route_blocks, starting_lane
 from navsim_io.pdm.world import AGENT_TYPES, OBJECT_TYPES, STATE_SIZE, AgentTracks, MapPolygon, PDMWorld
 from navsim_io.scene import Scene, SceneFilter, SceneLoader, SensorConfig
 
 MAP_RADIUS_M = 100.0  # PDMDrivableMap.from_simulation: a 200 m square around the ego centre
 OBSERVATION_FRAMES = 11  # 2 Hz frames current .. current + 10 (5 s, the v1.1 horizon; v2 uses the first 9)
 HUMAN_POSES = 8  # v2 human filter: the logged 4 s future at 0.5 s
-ROUTE_WINDOW = 30  # Dijkstra target: last roadblock of a 30-roadblock window
-BACKWARD_DEPTH, FORWARD_DEPTH = 15, 30  # route correction BFS depths
-CANDIDATE_HEADING_ERROR, CANDIDATE_DISPLACEMENT_M = np.pi / 4.0, 3.0
-LOOP_OVERLAP_M2 = 1.0
 L = SemanticMapLayer
 
 
@@ -97,177 +91,6 @@ def map_polygons(map_api, ego_state: np.ndarray, radius: float = MAP_RADIUS_M) -
     centre = ego_state[:2] + REAR_AXLE_TO_CENTER * np.array([np.cos(ego_state[2]), np.sin(ego_state[2])])
     return [MapPolygon(entry.id, entry.layer.name.lower(), entry.polygon)
             for entry in map_api.get_drivable_area_map(centre, radius)]
-
-
-def load_route_blocks(map_api, roadblock_ids, token: str) -> list:
-    """Route roadblocks in order, de-duplicated; each id is a ROADBLOCK, else a ROADBLOCK_CONNECTOR."""
-    blocks = []
-    for block_id in dict.fromkeys(str(i) for i in roadblock_ids):
-        block = map_api.get_map_object(block_id, L.ROADBLOCK) or map_api.get_map_object(block_id,
-                                                                                        L.ROADBLOCK_CONNECTOR)
-        if block is None:
-            raise ValueError(f"token {token}: route roadblock id {block_id} (field roadblock_ids) is neither a "
-                             f"roadblock nor a roadblock connector of map {map_api.map_name}")
-        blocks.append(block)
-    return blocks
-
-
-def _nearest_baseline_errors(lane, pose: np.ndarray) -> tuple[float, float]:
-    """(displacement, |heading error|) of the lane baseline point nearest to the pose."""
-    path = lane.baseline_path
-    distances = np.hypot(path[:, 0] - pose[0], path[:, 1] - pose[1])
-    i = int(np.argmin(distances))
-    return float(distances[i]), float(abs(wrap_angle(path[i, 2] - pose[2])))
-
-
-def starting_block(map_api, pose: np.ndarray, route_ids: list[str]):
-    """The block the ego starts in and the candidate blocks (route_utils.get_current_roadblock_candidates)."""
-    layers = (L.ROADBLOCK, L.ROADBLOCK_CONNECTOR)
-    proximal = map_api.get_proximal_map_objects(pose[:2], 1.0, layers)
-    candidates = proximal[L.ROADBLOCK] + proximal[L.ROADBLOCK_CONNECTOR]
-    if not candidates:
-        for layer in layers:
-            nearest_id, _ = map_api.get_distance_to_nearest_map_object(pose[:2], layer)
-            block = None if nearest_id is None else map_api.get_map_object(nearest_id, layer)
-            if block is not None:
-                candidates.append(block)
-    if not candidates:
-        raise ValueError("no roadblock or roadblock connector near the ego")
-    displacement = []
-    valid, valid_on_route = [], []
-    for block in candidates:
-        errors = [_nearest_baseline_errors(lane, pose) for lane in block.interior_edges]
-        best = min(errors, default=(np.inf, np.inf))
-        displacement.append(best[0])
-        if best[1] < CANDIDATE_HEADING_ERROR and best[0] < CANDIDATE_DISPLACEMENT_M:
-            valid.append((best[0], block))
-            if block.id in route_ids:
-                valid_on_route.append((best[0], block))
-    for group in (valid_on_route, valid):
-        if group:
-            best_index = int(np.argmin([d for d, _ in group]))
-            return group[best_index][1], [b for _, b in group]
-    return candidates[int(np.argmin(displacement))], candidates
-
-
-def _bfs(start, targets: set[str], forward: bool, max_depth: int) -> list | None:
-    """Shortest block path start -> any target over outgoing (or incoming) edges, within max_depth edges."""
-    parents = {start.id: None}
-    blocks = {start.id: start}
-    queue = deque([(start, 0)])
-    while queue:
-        block, depth = queue.popleft()
-        if block.id in targets and block.id != start.id:
-            path = []
-            node = block.id
-            while node is not None:
-                path.append(blocks[node])
-                node = parents[node]
-            return path[::-1]
-        if depth >= max_depth:
-            continue
-        for nxt in (block.outgoing_edges if forward else block.incoming_edges):
-            if nxt.id not in parents:
-                parents[nxt.id] = block.id
-                blocks[nxt.id] = nxt
-                queue.append((nxt, depth + 1))
-    return None
-
-
-def correct_route(map_api, pose: np.ndarray, blocks: list) -> list:
-    """PDM-Closed's route_roadblock_correction: start on route, connected consecutive blocks, no loops."""
-    if not blocks:
-        return blocks
-    route = list(blocks)
-    start, candidates = starting_block(map_api, pose, [b.id for b in route])
-    if start.id not in {b.id for b in route}:
-        # Fix 1: ego off route. Backward from the first route block to a candidate, else forward to the route.
-        back = _bfs(route[0], {c.id for c in candidates}, forward=False, max_depth=BACKWARD_DEPTH)
-        if back is not None:
-            route = back[::-1][:-1] + route
-        else:
-            ahead = _bfs(start, {b.id for b in route[:3]}, forward=True, max_depth=FORWARD_DEPTH)
-            if ahead is not None:
-                end = [b.id for b in route].index(ahead[-1].id)
-                route = ahead + route[end + 1:]
-    # Fix 2: bridge consecutive blocks that are not connected.
-    fixed = [route[0]]
-    for prev, nxt in zip(route, route[1:]):
-        if prev.id not in {b.id for b in nxt.incoming_edges}:
-            bridge = _bfs(prev, {nxt.id}, forward=True, max_depth=FORWARD_DEPTH)
-            if bridge is not None and len(bridge) >= 3:
-                fixed.extend(bridge[1:-1])
-        fixed.append(nxt)
-    # Fix 3: cut at the first connector overlapping an earlier connector by more than 1 m^2.
-    connectors = []
-    for i, block in enumerate(fixed):
-        if block.layer == L.ROADBLOCK_CONNECTOR:
-            if any(block.polygon.intersection(c.polygon).area > LOOP_OVERLAP_M2 for c in connectors):
-                return fixed[:i]
-            connectors.append(block)
-    return fixed
-
-
-def starting_lane(route_lanes: list, state: np.ndarray):
-    """PDM-Closed's _get_starting_lane: lane containing the rear axle with the smallest heading error, else the
-    first lane containing the box centre, else the lane closest to the ego footprint."""
-    axle = shapely.Point(state[0], state[1])
-    containing = [lane for lane in route_lanes if lane.polygon.contains(axle)]
-    if containing:
-        errors = [_nearest_baseline_errors(lane, state)[1] for lane in containing]
-        return containing[int(np.argmin(errors))]
-    centre = state[:2] + REAR_AXLE_TO_CENTER * np.array([np.cos(state[2]), np.sin(state[2])])
-    footprint = shapely.Polygon(footprint_coords(state[None])[0, :4])
-    best, best_distance = None, np.inf
-    for lane in route_lanes:
-        if lane.polygon.contains(shapely.Point(*centre)):
-            return lane
-        distance = lane.polygon.distance(footprint)
-        if distance < best_distance:
-            best, best_distance = lane, distance
-    return best
-
-
-def dijkstra_centerline(start_lane, route_blocks: list, route_lane_ids: set[str]) -> list:
-    """Lanes from the starting lane to the last roadblock of the 30-block window (Dijkstra over outgoing route
-    lanes, cost = baseline length); if unreachable, to the deepest, then cheapest, expanded lane."""
-    block_ids = [b.id for b in route_blocks]
-    start_block = start_lane.parent.id
-    first = block_ids.index(start_block) if start_block in block_ids else 0
-    target = route_blocks[first: first + ROUTE_WINDOW][-1].id
-    dist = {start_lane.id: start_lane.baseline_length}
-    depth = {start_lane.id: 1}
-    parent = {start_lane.id: None}
-    lanes = {start_lane.id: start_lane}
-    heap = [(dist[start_lane.id], 0, start_lane.id)]
-    expanded: list[str] = []
-    counter = 1
-    goal = None
-    while heap:
-        d, _, lane_id = heapq.heappop(heap)
-        if d > dist[lane_id] or lane_id in expanded:
-            continue
-        lane = lanes[lane_id]
-        if lane.parent.id == target:
-            goal = lane_id
-            break
-        expanded.append(lane_id)
-        for nxt in lane.outgoing_edges:
-            if nxt.id not in route_lane_ids:
-                continue
-            alt = d + nxt.baseline_length
-            if alt < dist.get(nxt.id, np.inf):
-                dist[nxt.id], depth[nxt.id], parent[nxt.id], lanes[nxt.id] = alt, depth[lane_id] + 1, lane_id, nxt
-                heapq.heappush(heap, (alt, counter, nxt.id))
-                counter += 1
-    if goal is None:
-        deepest = max(depth[i] for i in expanded)
-        goal = min((dist[i], i) for i in expanded if depth[i] == deepest)[1]
-    path = []
-    while goal is not None:
-        path.append(lanes[goal])
-        goal = parent[goal]
-    return path[::-1]
 
 
 def red_light_ids(scene: Scene, route_lane_ids: set[str], num_frames: int = OBSERVATION_FRAMES) -> list[list[str]]:

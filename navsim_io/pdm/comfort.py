@@ -40,7 +40,7 @@ def _savgol_operator(n: int, window: int, polyorder: int, deriv: int, delta: flo
 def _filter(values: np.ndarray, window: int, polyorder: int, deriv: int = 0, delta: float = 1.0) -> np.ndarray:
     n = values.shape[-1]
     operator = _savgol_operator(n, min(window, n), polyorder, deriv, float(delta))
-    return values @ operator.T
+    return np.einsum("...j,ij->...i", values, operator)  # batch-independent bits, unlike a BLAS matmul
 
 
 def _smooth(values: np.ndarray, window: int, polyorder: int = 2) -> np.ndarray:

@@ -138,8 +138,16 @@ def _map(path, raw) -> tuple[list[MapPolygon], np.ndarray, list[str], float | No
     return polygons, centerline, [str(r) for r in route], speed
 
 
-def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
-    """Validate and convert one scenario dict (see the module docstring)."""
+def parse_scenario(data: dict, path: str | Path = "<scenario>", metric: str = "v1.1") -> Scenario:
+    """Validate and convert one scenario dict (see the module docstring) into the world scored by `metric`.
+
+    `traffic_lights` is a v2 field of the format: the official v1.1 runs behind the expected files saw no traffic
+    lights, so a v1.1 world gets none (its PDM-Closed then drives through a red junction, as theirs did). The
+    lights are still validated for both versions. `ego_history` states are always in the body frame
+    (`velocity_frame` belongs to `ego` alone).
+    """
+    if metric not in ("v1.1", "v2"):
+        raise ValueError(f"metric must be 'v1.1' or 'v2', got {metric!r}")
     path = Path(path)
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: expected a JSON object at top level")
@@ -173,7 +181,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
                                   for i, e in enumerate(entries)])
         if np.any(history_times >= 0):
             raise _err(path, "ego_history", "times must be negative (before t = 0)")
-        history = np.stack([_state(path, f"ego_history[{i}]", e, frame) for i, e in enumerate(entries)])
+        history = np.stack([_state(path, f"ego_history[{i}]", e, "body") for i, e in enumerate(entries)])
 
     red = []
     for i, light in enumerate(data.get("traffic_lights", [])):
@@ -183,7 +191,7 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
         if status not in ("RED", "GREEN", "YELLOW", "UNKNOWN"):
             raise _err(path, f"traffic_lights[{i}].status", f"unknown status {light.get('status')!r}")
         lid = str(light["lane_connector_id"])
-        if status == "RED" and lid in route:
+        if status == "RED" and lid in route and metric == "v2":
             red.append(lid)
 
     world = PDMWorld(
@@ -195,11 +203,11 @@ def parse_scenario(data: dict, path: str | Path = "<scenario>") -> Scenario:
     return Scenario(path, world, candidate, candidate_interval, str(data.get("description", "")))
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate one scenario JSON file; errors name the file and the offending field."""
+def load_scenario(path: str | Path, metric: str = "v1.1") -> Scenario:
+    """Read and validate one scenario JSON file for `metric`; errors name the file and the offending field."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise ScenarioError(f"{path}: not valid JSON ({exc})") from None
-    return parse_scenario(data, path)
+    return parse_scenario(data, path, metric)

@@ -67,7 +67,8 @@ def fit_velocity_curvature_profiles(poses: np.ndarray, dt: float = DISCRETIZATIO
     along = np.cos(headings) * diffs[..., 0] + np.sin(headings) * diffs[..., 1]  # (B, m)
     suffix = np.cumsum(along[:, ::-1], axis=1)[:, ::-1]
     a_t_y = np.concatenate([dt * suffix[:, :1], dt**2 * suffix[:, 1:]], axis=1)
-    solution = a_t_y @ _velocity_fit_operator(m, float(dt)).T
+    # einsum, not a BLAS matmul: each proposal's fit is then bit-identical whatever the batch it is scored in.
+    solution = np.einsum("bj,ij->bi", a_t_y, _velocity_fit_operator(m, float(dt)))
     velocity = _integrate_profile(solution[:, 0], solution[:, 1:], dt)
 
     # Curvature fit: dheading_j = dt * v_j * (k0 + dt * sum_{i<j} kdot_i).
