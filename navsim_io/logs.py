@@ -24,6 +24,7 @@ from navsim_io.geometry import (
     wrap_angle,
 )
 from navsim_io.fileio import atomic_write_bytes
+from navsim_io.pickles import portable_dumps
 from navsim_io.sensors import CameraCalibration
 
 CAMERA_CHANNELS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
@@ -321,7 +322,10 @@ def read_log(path) -> list[dict]:
 
 
 def write_log(path, frames: Sequence[dict]) -> None:
-    """Write frames as a log pickle (HIGHEST_PROTOCOL, like OpenScene), atomically, after strict validation."""
+    """Write frames as a log pickle, atomically, after strict validation.
+
+    Protocol 4 with numpy-1 module paths (`navsim_io.pickles`), so NAVSIM's own numpy-1.x devkit opens it too.
+    """
     path = Path(path)
     frames = list(frames)
     for index, frame in enumerate(frames):
@@ -329,7 +333,7 @@ def write_log(path, frames: Sequence[dict]) -> None:
             validate_frame(frame, path.stem, index, complete=True)
         except LogFormatError as exc:
             raise LogFormatError(f"{path}: {exc}") from None
-    atomic_write_bytes(path, pickle.dumps(frames, protocol=pickle.HIGHEST_PROTOCOL))
+    atomic_write_bytes(path, portable_dumps(frames))
 
 
 # ----------------------------------------------------------------------------------------------------- building frames

@@ -14,7 +14,6 @@ only the handful of classes a submission contains.
 from __future__ import annotations
 
 import copyreg
-import io
 import math
 import pickle
 import re
@@ -26,15 +25,15 @@ import numpy as np
 
 from navsim_io.scene import Trajectory, TrajectorySampling
 from navsim_io.fileio import atomic_write_bytes
+from navsim_io.pickles import PortablePickler, portable_dumps
 
-try:  # numpy >= 2 moved the array pickling helper; submissions still name the numpy-1 path
+try:  # numpy >= 2 moved the array pickling helper; our submissions name the numpy-1 path, NAVSIM's may name either
     from numpy._core.multiarray import _reconstruct as _np_reconstruct
 except ImportError:  # pragma: no cover - numpy 1.x
     from numpy.core.multiarray import _reconstruct as _np_reconstruct
 
 NAVSIM_TRAJECTORY = ("navsim.common.dataclasses", "Trajectory")
 NUPLAN_SAMPLING = ("nuplan.planning.simulation.trajectory.trajectory_sampling", "TrajectorySampling")
-NUMPY_RECONSTRUCT = ("numpy.core.multiarray", "_reconstruct")  # importable by numpy 1.x and 2.x alike
 METADATA_KEYS = ("team_name", "authors", "email", "institution", "country / region")
 LEADERBOARD_NUM_POSES = 8
 LEADERBOARD_INTERVAL_S = 0.5
@@ -104,10 +103,10 @@ def validate_submission(info: SubmissionInfo, predictions: Mapping[str, Any], sp
         raise SubmissionError("invalid submission:\n  " + "\n  ".join(shown))
 
 
-class _NavsimPickler(pickle._Pickler):
-    """Pure-Python pickler that writes NAVSIM's / nuPlan's / numpy-1 class paths for our objects."""
+class _NavsimPickler(PortablePickler):
+    """Writes NAVSIM's / nuPlan's class paths for our objects (and numpy-1 paths for arrays)."""
 
-    _ALIASES = {Trajectory: NAVSIM_TRAJECTORY, TrajectorySampling: NUPLAN_SAMPLING}
+    aliases = {Trajectory: NAVSIM_TRAJECTORY, TrajectorySampling: NUPLAN_SAMPLING}
 
     def reducer_override(self, obj):
         if isinstance(obj, Trajectory):
@@ -120,23 +119,10 @@ class _NavsimPickler(pickle._Pickler):
             return copyreg.__newobj__, (TrajectorySampling,), state
         return NotImplemented
 
-    def save_global(self, obj, name=None):
-        alias = self._ALIASES.get(obj)
-        if alias is None and obj is _np_reconstruct:
-            alias = NUMPY_RECONSTRUCT
-        if alias is None:
-            return super().save_global(obj, name)
-        self.save(alias[0])
-        self.save(alias[1])
-        self.write(pickle.STACK_GLOBAL)
-        self.memoize(obj)
-
 
 def dumps_submission(info: SubmissionInfo, predictions: Mapping[str, Trajectory]) -> bytes:
-    buffer = io.BytesIO()
     payload = {**info.as_dict(), "predictions": [dict(predictions)]}
-    _NavsimPickler(buffer, protocol=4).dump(payload)
-    return buffer.getvalue()
+    return portable_dumps(payload, _NavsimPickler)
 
 
 def write_submission(path: str | Path, info: SubmissionInfo, predictions: Mapping[str, Trajectory],
