@@ -5,21 +5,20 @@ speeds against a constant-velocity forecast of the t = 0 objects (+ red lights o
 proposals with the LQR tracker, scores them with the PDM scorer of the metric version and extends the winner's
 UNSIMULATED IDM path to 5 s (pdm_score.md §2.3). NAVSIM's quirks are kept: the leading agent is refreshed only at
 even steps (so the first step brakes at -3 m/s^2 against an all-zero "leader"), the leader array is shared by the
-five proposals of a path within a step, and the t = 0 pose is the path point nearest the rear axle.
+five proposals of a path within a step, and the t = 0 pose is the path point nearest the rear axle. The
+unroll itself is compiled (`navsim_io.pdm.idm_unroll`); the corridor search and the scoring stay here.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import shapely
-from numba import njit
 from shapely.ops import substring as shapely_substring
 
 from navsim_io.geometry import box_corners, wrap_angle
 from navsim_io.pdm import ego, idm, metrics, metrics_v2
 from navsim_io.pdm.comfort import is_comfortable
+from navsim_io.pdm.idm_unroll import interpolate_path_poses, unroll
 from navsim_io.pdm.observation import Observation
 from navsim_io.pdm.scorer import multiplier, scene_context, weighted_score
 from navsim_io.pdm.simulation import simulate
@@ -37,38 +36,6 @@ LEADING_AGENT_UPDATE_RATE = 2
 RED_LIGHT = "red_light"
 
 
-@njit(cache=True)
-def _interpolate_poses(distances, path_index, progress, poses, out) -> None:
-    """out[i] = (x, y, unwrapped heading) of path path_index[i] at arc length distances[i] clipped to
-    [1e-5, length]: NumPy's `np.interp` per column, the same operations (and so the same bits), without its
-    per-call overhead (PDM-Closed interpolates every proposal at every one of its 50 steps)."""
-    for i in range(distances.shape[0]):
-        xp, fp = progress[path_index[i]], poses[path_index[i]]
-        n = xp.shape[0]
-        x = min(max(distances[i], 1e-5), xp[n - 1])
-        lo, hi = 0, n  # j = the last index with xp[j] <= x (searchsorted right - 1)
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if xp[mid] <= x:
-                lo = mid + 1
-            else:
-                hi = mid
-        j = lo - 1
-        for c in range(3):
-            if j < 0:
-                out[i, c] = fp[0, c]
-            elif j >= n - 1 or xp[j] == x:
-                out[i, c] = fp[j, c]
-            else:
-                slope = (fp[j + 1, c] - fp[j, c]) / (xp[j + 1] - xp[j])
-                value = slope * (x - xp[j]) + fp[j, c]
-                if math.isnan(value):
-                    value = slope * (x - xp[j + 1]) + fp[j + 1, c]
-                    if math.isnan(value) and fp[j, c] == fp[j + 1, c]:
-                        value = fp[j, c]
-                out[i, c] = value
-
-
 class Path:
     """NAVSIM's PDMPath: poses with cumulative arc length, unwrapped heading and a shapely LineString."""
 
@@ -81,9 +48,12 @@ class Path:
         self.linestring = shapely.linestrings(self.poses[:, :2])
 
     def interpolate(self, distances) -> np.ndarray:
-        d = np.asarray(distances, dtype=np.float64)
-        return interpolate_on_paths(d.ravel(), np.zeros(d.size, dtype=np.int64), self.progress[None],
-                                    self.poses[None]).reshape(d.shape + (3,))
+        """Poses at arc lengths clipped to [1e-5, length], heading wrapped to [-pi, pi]."""
+        d = np.ascontiguousarray(distances, dtype=np.float64)
+        out = np.empty((d.size, 3))
+        interpolate_path_poses(d.ravel(), np.zeros(d.size, dtype=np.int64), self.progress[None], self.poses[None], out)
+        out[:, 2] = wrap_angle(out[:, 2])
+        return out.reshape(d.shape + (3,))
 
     def project(self, points_xy: np.ndarray) -> np.ndarray:
         return shapely.line_locate_point(self.linestring, shapely.points(points_xy))
@@ -94,16 +64,6 @@ class Path:
         if inside.sum() > 1:
             return shapely.linestrings(self.poses[inside, :2])
         return shapely_substring(self.linestring, start, end)
-
-
-def interpolate_on_paths(distances: np.ndarray, path_index: np.ndarray, progress: np.ndarray,
-                         poses: np.ndarray) -> np.ndarray:
-    """(n,) arc lengths on paths path_index of (n_paths, M) progress / (n_paths, M, 3) poses -> (n, 3) poses with
-    the heading wrapped to [-pi, pi]."""
-    out = np.empty((len(distances), 3))
-    _interpolate_poses(np.ascontiguousarray(distances, dtype=np.float64), path_index, progress, poses, out)
-    out[:, 2] = wrap_angle(out[:, 2])
-    return out
 
 
 def parallel_path(poses: np.ndarray, offset: float) -> np.ndarray:
@@ -169,6 +129,15 @@ class PlannerObservation:
         for i, polygon in enumerate(self.red_polygons):
             lights[:, i] = polygon
         self.map_polygons = np.concatenate([objects, lights], axis=1)
+        # The same polygons as vertex tables for the compiled unroll: boxes (4 corners each), then red lights
+        # (exterior rings; lane connector polygons have no holes).
+        rings = [np.asarray(p.exterior.coords)[:-1] for p in self.red_polygons]
+        counts = [4] * len(order) + [len(r) for r in rings]
+        self.polygon_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.polygon_xy = np.empty((num_maps, int(self.polygon_ptr[-1]), 2))
+        self.polygon_xy[:, : 4 * len(order)] = self.map_corners.reshape(num_maps, 4 * len(order), 2)
+        for ring, start in zip(rings, self.polygon_ptr[len(order):]):
+            self.polygon_xy[:, start: start + len(ring)] = ring
         self.collided = np.asarray(shapely.intersects(objects[0], footprint), dtype=bool)
         self.red_collided = np.array([footprint.within(p) for p in self.red_polygons], dtype=bool)
 
@@ -202,26 +171,23 @@ class ProposalGenerator:
         self.progress = np.zeros((num, NUM_TRAJECTORY_STEPS + 1))
         self.velocity = np.zeros((num, NUM_TRAJECTORY_STEPS + 1))
         self.leading = np.zeros((num, NUM_TRAJECTORY_STEPS + 1, 3))  # progress, velocity, rear length
-        self.corridors: dict = {}  # path -> corridor polygon; ("objects" | "blocks", ...) -> per-map caches
+        self.corridor_table = None  # built at the first unroll, once the starting progress is known
         self.ignored = np.concatenate([observation.collided, np.zeros(len(observation.red_tokens), bool)])
         # The lateral paths are offsets of one centerline: same number of poses, so they stack into tables.
         self.progress_table = np.stack([p.progress for p in paths])
         self.pose_table = np.stack([p.poses for p in paths])
 
     def generate(self) -> np.ndarray:
-        """Unroll all proposals over the proposal horizon (the paths are independent, so they share each step)."""
-        batches = [np.flatnonzero(self.path_of == path_idx) for path_idx in range(len(self.paths))]
-        for batch in batches:
-            self._initialize(batch)
-        for time_idx in range(1, NUM_PROPOSAL_STEPS + 1):
-            self._step(batches, slice(None), time_idx)
+        """Unroll all proposals over the proposal horizon (path-major rows, so each path's proposals are one
+        block, as NAVSIM's per-path leader arrays need)."""
+        for path_idx in range(len(self.paths)):
+            self._initialize(np.flatnonzero(self.path_of == path_idx))
+        self._unroll(np.arange(len(self.path_of)), 1, NUM_PROPOSAL_STEPS + 1)
         return self.states[:, : NUM_PROPOSAL_STEPS + 1]
 
     def extend(self, proposal: int) -> np.ndarray:
         """Continue the chosen proposal's unroll alone to the trajectory horizon (5 s)."""
-        batch = np.array([proposal])
-        for time_idx in range(NUM_PROPOSAL_STEPS + 1, NUM_TRAJECTORY_STEPS + 1):
-            self._step([batch], slice(proposal, proposal + 1), time_idx)
+        self._unroll(np.array([proposal]), NUM_PROPOSAL_STEPS + 1, NUM_TRAJECTORY_STEPS + 1)
         return self.states[proposal]
 
     def _initialize(self, batch: np.ndarray) -> None:
@@ -231,121 +197,47 @@ class ProposalGenerator:
         self.velocity[batch, 0] = self.world.ego_state[STATE_VX]
         self.states[batch, 0] = path.interpolate([progress])[0]
 
-    def _step(self, batches: list[np.ndarray], proposals: slice, time_idx: int) -> None:
-        """One IDM step of the proposals (a slice: basic indexing, no copies) of `batches` (one per path)."""
-        if time_idx % LEADING_AGENT_UPDATE_RATE != 0:  # the leading agent is refreshed at even steps only
-            self.leading[proposals, time_idx] = self.leading[proposals, time_idx - 1]
-        else:
-            self._update_leading(batches, time_idx)
-        lead = self.leading[proposals, time_idx]
-        self.progress[proposals, time_idx], self.velocity[proposals, time_idx] = idm.idm_step(
-            self.progress[proposals, time_idx - 1], self.velocity[proposals, time_idx - 1], lead[:, 0], lead[:, 1],
-            lead[:, 2], self.target_of[proposals], STEP_S)
-        self.states[proposals, time_idx] = interpolate_on_paths(
-            self.progress[proposals, time_idx], self.path_of[proposals], self.progress_table, self.pose_table)
+    def _unroll(self, rows: np.ndarray, first_step: int, last_step: int) -> None:
+        if self.corridor_table is None:
+            self.corridor_table = self._corridor_table()
+        obs = self.obs
+        unroll(first_step, last_step, rows, self.path_of, self.target_of, self.progress, self.velocity, self.states,
+               self.leading, *self.corridor_table, obs.polygon_xy, obs.polygon_ptr, len(obs.tokens),
+               obs.is_agent, obs.unique_speed, obs.unique_heading, self.progress_table, self.pose_table,
+               LEADING_AGENT_UPDATE_RATE, STEP_S)
 
-    def _corridor_objects(self, path_idx: int, first: int):
-        """For every forecast map: the (not ignored) objects intersecting the path's corridor and the arc lengths
-        of their centroids along the path, as per-map arrays; computed for all maps at once, cached per path."""
-        key = ("objects", path_idx)
-        if key not in self.corridors:
-            corridor = self._corridor(path_idx, first)
-            maps = self.obs.map_polygons
+    def _corridor_table(self):
+        """Per path and forecast map, the (not ignored) objects intersecting the path's driving corridor and the
+        arc lengths of their centroids along the path, as CSR arrays (hit_ptr[path, map] .. [path, map + 1])."""
+        maps = self.obs.map_polygons
+        num_maps = maps.shape[0]
+        ptr = np.zeros((len(self.paths), num_maps + 1), dtype=np.int64)
+        objects, progress = [], []
+        offset = 0
+        for path_idx, path in enumerate(self.paths):
+            corridor = self._corridor(path_idx)
             shapely.prepare(corridor)
             inside = shapely.intersects(maps, corridor) & ~self.ignored[None] if maps.size else \
                 np.zeros(maps.shape, dtype=bool)
             map_idx, hits = np.nonzero(inside)  # row-major: per map, ascending object index
-            progress = np.zeros(len(hits))
+            hit_progress = np.zeros(len(hits))
             if len(hits):  # a static object has the same centroid on every map: project each point once
                 points, inverse = np.unique(shapely.get_coordinates(shapely.centroid(maps[inside])), axis=0,
                                             return_inverse=True)
-                progress = self.paths[path_idx].project(points)[inverse.ravel()]
-            bounds = np.searchsorted(map_idx, np.arange(maps.shape[0] + 1)).tolist()
-            self.corridors[key] = ([hits[a:b] for a, b in zip(bounds, bounds[1:])],
-                                   [progress[a:b] for a, b in zip(bounds, bounds[1:])])
-        return self.corridors[key]
+                hit_progress = path.project(points)[inverse.ravel()]
+            ptr[path_idx] = offset + np.searchsorted(map_idx, np.arange(num_maps + 1))
+            objects.append(hits)
+            progress.append(hit_progress)
+            offset += len(hits)
+        lengths = np.array([p.length for p in self.paths])
+        return (ptr, np.concatenate(objects).astype(np.int64), np.concatenate(progress).astype(np.float64), lengths)
 
-    def _corridor(self, path_idx: int, first: int):
-        if path_idx not in self.corridors:
-            start = self.progress[first, 0]
-            end = start + abs(self.targets.max()) * NUM_TRAJECTORY_STEPS * STEP_S
-            ahead = self.paths[path_idx].substring(start, end)
-            self.corridors[path_idx] = shapely.buffer(ahead, ego.WIDTH / 2.0, cap_style="square")
-        return self.corridors[path_idx]
-
-    def _leading_candidates(self, batches: list[np.ndarray], map_idx: int):
-        """Per forecast map: the paths with nothing in their corridor (batch, path length), and for the others
-        their proposals, corridor objects (with arc lengths) and the mask of which object is on whose path."""
-        idle, active = [], []
-        for batch in batches:
-            path_idx = self.path_of[batch[0]]
-            hits_by_map, progress_by_map = self._corridor_objects(path_idx, batch[0])
-            if len(hits_by_map[map_idx]):
-                active.append((batch, hits_by_map[map_idx], progress_by_map[map_idx]))
-            else:
-                idle.append((batch, self.paths[path_idx].length))
-        if not active:
-            return idle, active, None, None, None, None
-        rows = np.concatenate([batch for batch, _, _ in active])
-        hits = np.concatenate([h for _, h, _ in active])
-        hit_progress = np.concatenate([p for _, _, p in active])
-        row_block = np.repeat(np.arange(len(active)), [len(batch) for batch, _, _ in active])
-        hit_block = np.repeat(np.arange(len(active)), [len(h) for _, h, _ in active])
-        return idle, active, rows, hits, hit_progress, row_block[:, None] == hit_block[None, :]
-
-    def _update_leading(self, batches: list[np.ndarray], time_idx: int) -> None:
-        """The leading object of every proposal (arc length, speed along the ego heading, rear length).
-
-        The proposals of all paths are handled in one pass: a proposal considers the objects in its own path's
-        corridor (a block-diagonal mask), and the footprint-object distances are computed only for the pairs
-        with the object ahead; NAVSIM's per-path results, from fewer numpy and GEOS calls.
-        """
-        map_idx = self.obs.step_map(time_idx)
-        key = ("blocks", map_idx, len(batches[0]), int(batches[0][0]))
-        if key not in self.corridors:
-            self.corridors[key] = self._leading_candidates(batches, map_idx)
-        idle, active, rows, hits, hit_progress, same_path = self.corridors[key]
-        for batch, length in idle:  # nothing in the corridor: every proposal follows the path end
-            self.leading[batch, time_idx] = (length, 0.0, ego.LENGTH / 2.0)
-        if not active:
-            return
-        current = self.progress[rows, time_idx - 1]
-        ahead = same_path & (hit_progress[None, :] > current[:, None])
-        any_ahead = ahead.any(axis=1)
-        lead_distance = np.zeros(len(rows))
-        lead_speed = np.zeros(len(rows))  # the object's speed along the ego heading (0 if static)
-        sets_speed = np.zeros(len(rows), dtype=bool)  # a red light leaves the shared speed as it was
-        if any_ahead.any():
-            r, c = np.nonzero(ahead)
-            footprints = shapely.polygons(ego.footprint_coords(self.states[rows, time_idx - 1])[:, :4])
-            distances = np.full(ahead.shape, np.inf)
-            distances[r, c] = shapely.distance(footprints[r], self.obs.polygons(map_idx)[hits[c]])
-            best = np.argmin(distances, axis=1)  # first nearest, as np.argmin in NAVSIM
-            lead_distance = current + distances[np.arange(len(rows)), best]
-            obj = hits[best]
-            sets_speed = any_ahead & (obj < len(self.obs.tokens))
-            moving = sets_speed.copy()
-            moving[sets_speed] = self.obs.is_agent[obj[sets_speed]]
-            ego_heading = self.states[rows[moving], time_idx - 1, 2]
-            relative = wrap_angle(self.obs.unique_heading[obj[moving]] - ego_heading)
-            lead_speed[moving] = self.obs.unique_speed[obj[moving]] * np.cos(relative)
-        any_ahead, sets_speed = any_ahead.tolist(), sets_speed.tolist()
-        lead_distance, lead_speed = lead_distance.tolist(), lead_speed.tolist()
-        out, i = [], 0
-        for batch, _, _ in active:
-            leading = [0.0, 0.0, 0.0]  # shared by the proposals of this path within this step, as in NAVSIM
-            length = self.paths[self.path_of[batch[0]]].length
-            for _ in range(len(batch)):
-                if any_ahead[i]:
-                    leading[0] = lead_distance[i]
-                    if sets_speed[i]:
-                        leading[1] = lead_speed[i]
-                else:
-                    leading[0] = length
-                    leading[2] = ego.LENGTH / 2.0
-                out.append(list(leading))
-                i += 1
-        self.leading[rows, time_idx] = out
+    def _corridor(self, path_idx: int):
+        """The path from the proposals' start to start + v_target,max * 5 s, buffered by half the ego width."""
+        start = self.progress[np.flatnonzero(self.path_of == path_idx)[0], 0]
+        end = start + abs(self.targets.max()) * NUM_TRAJECTORY_STEPS * STEP_S
+        ahead = self.paths[path_idx].substring(start, end)
+        return shapely.buffer(ahead, ego.WIDTH / 2.0, cap_style="square")
 
 
 def score_internal(world: PDMWorld, states: np.ndarray, obs: PlannerObservation, drivable_map, centerline,
