@@ -70,6 +70,19 @@ class ConstantVelocityAgent(_SensorlessAgent):
         return Trajectory(poses, self._sampling)
 
 
+class StandStillAgent(_SensorlessAgent):
+    """The floor every learned planner must clear: stay at the current pose (all-zero poses).
+
+    Under PDMS v1.1 such a plan, if nobody hits the braking ego, keeps NC, DAC, TTC and comfort and loses most of
+    ego progress where the reference moves (about 7/12 of a scene), and scores 1 where the reference barely moves.
+    """
+
+    agent_name = "stand_still"
+
+    def compute_trajectory(self, agent_input: AgentInput, scene: Scene | None = None) -> Trajectory:
+        return Trajectory(np.zeros((self._sampling.num_poses, 3)), self._sampling)
+
+
 class HumanAgent(_SensorlessAgent):
     """Privileged log replay: the recorded future ego poses (NAVSIM's `scene.get_future_trajectory`)."""
 
@@ -120,6 +133,7 @@ def reference_trajectory(ego_pose, reference_poses: np.ndarray, reference_times_
 
 AGENT_FACTORIES: dict[str, Callable[..., Agent]] = {
     "constant_velocity": ConstantVelocityAgent,
+    "stand_still": StandStillAgent,
     "human": HumanAgent,
     "pdm_closed": PDMClosedAgent,
 }

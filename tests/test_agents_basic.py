@@ -77,3 +77,24 @@ def test_pdm_closed_agent_follows_the_lane_behind_the_lead(loader):
     assert poses.shape == (8, 3) and np.all(np.isfinite(poses))
     np.testing.assert_allclose(poses[:, 1:], 0.0, atol=1e-6)  # stays on the straight lane centre
     assert np.all(np.diff(poses[:, 0]) > 0) and poses[-1, 0] < 20.0 + EGO_SPEED * 4.0  # never reaches the lead
+
+
+def test_stand_still_scores_seven_twelfths_where_the_reference_moves():
+    """Zero poses on a straight road with nobody around: NC, DAC, TTC, C kept; only the braking distance of the
+    simulated ego counts as progress, so the v1.1 score is (5 EP + 5 + 2) / 12 with a small EP."""
+    from pathlib import Path
+
+    from navsim_io.agents_basic import StandStillAgent
+    from navsim_io.pdm.scenario import load_scenario
+    from navsim_io.pdm.scorer import score_proposals
+
+    agent = build_agent("stand_still")
+    assert isinstance(agent, StandStillAgent) and not agent.requires_scene
+    traj = agent.compute_trajectory(_input(7.0, 0.0))
+    np.testing.assert_array_equal(traj.poses, np.zeros((8, 3)))
+    scenario = load_scenario(Path(__file__).parent / "data" / "scenarios" / "h1_straight_constant_speed.json")
+    row = score_proposals(scenario.world, traj.poses[None], "v1.1")[0]
+    assert (row["no_at_fault_collisions"], row["drivable_area_compliance"], row["time_to_collision_within_bound"],
+            row["comfort"]) == (1.0, 1.0, 1.0, 1.0)
+    assert 0.0 < row["ego_progress"] < 0.5  # the simulated ego brakes from its initial speed
+    assert row["score"] == pytest.approx((5 * row["ego_progress"] + 7) / 12)
