@@ -73,8 +73,9 @@ class ConstantVelocityAgent(_SensorlessAgent):
 class StandStillAgent(_SensorlessAgent):
     """The floor every learned planner must clear: stay at the current pose (all-zero poses).
 
-    Under PDMS v1.1 such a plan, if nobody hits the braking ego, keeps NC, DAC, TTC and comfort and loses most of
-    ego progress where the reference moves (about 7/12 of a scene), and scores 1 where the reference barely moves.
+    Under PDMS v1.1 such a plan, if nobody hits the braking ego, keeps NC, DAC and TTC (and comfort when it is
+    already slow) and loses most of ego progress where the reference moves; where the reference barely moves it
+    scores 1. That share of scenes sets the floor a learned planner must clear.
     """
 
     agent_name = "stand_still"

@@ -79,9 +79,9 @@ def test_pdm_closed_agent_follows_the_lane_behind_the_lead(loader):
     assert np.all(np.diff(poses[:, 0]) > 0) and poses[-1, 0] < 20.0 + EGO_SPEED * 4.0  # never reaches the lead
 
 
-def test_stand_still_scores_seven_twelfths_where_the_reference_moves():
-    """Zero poses on a straight road with nobody around: NC, DAC, TTC, C kept; only the braking distance of the
-    simulated ego counts as progress, so the v1.1 score is (5 EP + 5 + 2) / 12 with a small EP."""
+def test_stand_still_keeps_the_safety_terms_and_loses_progress():
+    """Zero poses on a straight road with nobody around, from 10 m/s: NC, DAC and TTC kept; only the braking
+    distance of the simulated ego counts as progress, and the hard stop is not comfortable."""
     from pathlib import Path
 
     from navsim_io.agents_basic import StandStillAgent
@@ -95,6 +95,6 @@ def test_stand_still_scores_seven_twelfths_where_the_reference_moves():
     scenario = load_scenario(Path(__file__).parent / "data" / "scenarios" / "h1_straight_constant_speed.json")
     row = score_proposals(scenario.world, traj.poses[None], "v1.1")[0]
     assert (row["no_at_fault_collisions"], row["drivable_area_compliance"], row["time_to_collision_within_bound"],
-            row["comfort"]) == (1.0, 1.0, 1.0, 1.0)
+            row["comfort"]) == (1.0, 1.0, 1.0, 0.0)
     assert 0.0 < row["ego_progress"] < 0.5  # the simulated ego brakes from its initial speed
-    assert row["score"] == pytest.approx((5 * row["ego_progress"] + 7) / 12)
+    assert row["score"] == pytest.approx((5 * row["ego_progress"] + 5) / 12)
