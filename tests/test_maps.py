@@ -28,7 +28,7 @@ import pytest
 import shapely
 from shapely.geometry import LineString, Point, Polygon, box
 
-from navsim_io.maps import MapFormatError, SemanticMapLayer, get_map_api
+from navsim_io.maps import MapFormatError, MapLayerMissing, SemanticMapLayer, get_map_api
 from navsim_io.maps.api import MapAPI
 from navsim_io.maps.gpkg import GeoPackage
 from navsim_io.maps.roots import MAP_LOCATIONS, resolve_gpkg_path
@@ -226,9 +226,14 @@ def test_maps_root_layout_and_stubs(maps_root):
     assert get_map_api(maps_root, "las_vegas") is get_map_api(maps_root, VEGAS + ".gpkg")  # alias, cached
     with pytest.raises(MapFormatError, match="unknown map name 'boston'"):
         get_map_api(maps_root, "boston")
-    stub = r"sg-one-north/9.15.1915/map.gpkg: layer\(s\) missing: lane_groups_polygons"
-    with pytest.raises(MapFormatError, match=stub):
-        get_map_api(maps_root, "sg-one-north")  # a stub: enough for the devkit's start-up, not for queries
+    stub = get_map_api(maps_root, "sg-one-north")  # a stub opens, as in the devkit: layers are read on use
+    assert stub.get_proximal_map_objects(_pt(0, 0), 50.0, [L.LANE_CONNECTOR]) == {L.LANE_CONNECTOR: []}
+    missing = r"sg-one-north/9.15.1915/map.gpkg: layer 'lane_groups_polygons' is missing \(map 'sg-one-north'\)"
+    with pytest.raises(MapLayerMissing, match=missing):
+        stub.get_map_object("100", L.ROADBLOCK)
+    assert [error.layer for error in stub.check_layers()] == [
+        "lane_groups_polygons", "lane_group_connectors", "lanes_polygons",
+        "gen_lane_connectors_scaled_width_polygons", "baseline_paths", "intersections", "carpark_areas"]
 
 
 def test_map_api_cache_follows_the_file(tmp_path):
@@ -541,7 +546,8 @@ def test_null_primary_key_is_a_clear_error(tmp_path):
 
 
 @pytest.mark.parametrize("sql, params, call, message", [
-    ("DROP TABLE walkways", (), lambda a: a, r"layer\(s\) missing: walkways \(map 'us-nv-las-vegas-strip'\)"),
+    ("DROP TABLE walkways", (), lambda a: a.get_proximal_map_objects(_pt(0, 0), 1.0, [L.WALKWAYS]),
+     r"layer 'walkways' is missing \(map 'us-nv-las-vegas-strip'\); it is needed for WALKWAYS"),
     ("UPDATE crosswalks SET geom = ? WHERE fid = 801", (b"GP\x00\x0b\x00\x00\x00\x00",),
      lambda a: a.get_map_object("801", L.CROSSWALK),
      r"layer 'crosswalks', fid 801: column 'geom': invalid envelope type 5"),

@@ -12,7 +12,7 @@ from navsim_io.maps.api import (
     StopLine,
     get_map_api,
 )
-from navsim_io.maps.errors import MapFormatError
+from navsim_io.maps.errors import MapCrsError, MapFormatError, MapGeometryError, MapLayerMissing
 from navsim_io.maps.layers import SemanticMapLayer, StopLineType
 from navsim_io.maps.roots import (
     DEFAULT_MAP_VERSION,
@@ -25,7 +25,7 @@ from navsim_io.maps.roots import (
 
 __all__ = [
     "DEFAULT_MAP_VERSION", "DrivableAreaEntry", "LOCATION_UTM_EPSG", "Lane", "LaneConnector", "MAP_LOCATIONS",
-    "MAP_LOCATION_ALIASES", "MapAPI", "MapFormatError", "MapObject", "PolygonMapObject", "RoadBlock",
-    "RoadBlockConnector", "SemanticMapLayer", "StopLine", "StopLineType", "get_map_api", "normalize_map_name",
-    "resolve_gpkg_path",
+    "MAP_LOCATION_ALIASES", "MapAPI", "MapCrsError", "MapFormatError", "MapGeometryError", "MapLayerMissing",
+    "MapObject", "PolygonMapObject", "RoadBlock", "RoadBlockConnector", "SemanticMapLayer", "StopLine",
+    "StopLineType", "get_map_api", "normalize_map_name", "resolve_gpkg_path",
 ]

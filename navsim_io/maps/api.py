@@ -4,6 +4,9 @@ Semantics follow the devkit (nuplan_map.md §3.3, §4, §5): ids are the string 
 proximal queries return every object whose geometry intersects the axis-aligned square around the point, whole
 (lane connectors are found by their `lane_connectors` line, as in the devkit); relations come from the id columns.
 Layers are read on first use and indexed with one shapely STRtree each, so a query is a tree lookup, not a scan.
+Opening a map needs only the GeoPackage tables and `meta`: like the devkit, a layer is read (and validated) when a
+query first needs it, so a map with only the scoring layers answers every query that does not need the others,
+and a query that needs a missing layer raises MapLayerMissing naming the file and the layer.
 """
 
 from __future__ import annotations
@@ -18,12 +21,13 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Point
 
-from navsim_io.maps.errors import MapFormatError
+from navsim_io.maps.errors import MapFormatError, MapLayerMissing
 from navsim_io.maps.gpkg import GeoPackage, GpkgLayer
 from navsim_io.maps.layers import (
     DRIVABLE_AREA_TABLES,
-    MANDATORY_LAYERS,
+    LAYER_SCHEMAS,
     OBJECT_LAYER_TABLES,
+    SCORING_TABLES,
     SemanticMapLayer,
     StopLineType,
 )
@@ -33,6 +37,15 @@ L = SemanticMapLayer
 LANE_CONNECTOR_POLYGONS = "gen_lane_connectors_scaled_width_polygons"
 # What PDMDrivableMap.from_simulation queries (NAVSIM pdm_occupancy_map.py; nuplan_map.md §5.2 step 4).
 DRIVABLE_MAP_LAYERS = (L.ROADBLOCK, L.ROADBLOCK_CONNECTOR, L.INTERSECTION, L.CARPARK_AREA)
+# What each table is read for, for the message of a missing layer.
+_TABLE_USES = {
+    **{table: f"{layer.name} map objects" for layer, table in OBJECT_LAYER_TABLES.items()},
+    LANE_CONNECTOR_POLYGONS: "lane connector polygons (drivable-area map, LANE_CONNECTOR point queries)",
+    "baseline_paths": "baseline paths of lanes and lane connectors",
+    "boundaries": "left/right boundaries of lanes and lane connectors",
+    "road_segments": "is_in_layer(DRIVABLE_AREA)",
+    "generic_drivable_areas": "is_in_layer(DRIVABLE_AREA)",
+}
 
 
 class DrivableAreaEntry(NamedTuple):
@@ -372,12 +385,10 @@ class MapAPI:
     def __init__(self, gpkg_path, map_name: str):
         self.gpkg_path = Path(gpkg_path)
         self.map_name = normalize_map_name(map_name)
-        self._gpkg = GeoPackage(self.gpkg_path)
-        self.projected_crs = self._gpkg.projected_crs()
-        missing = [name for name in MANDATORY_LAYERS if not self._gpkg.has_layer(name)]
-        if missing:  # fail at load, not deep inside a query; a stub location lands here
-            raise MapFormatError(f"{self.gpkg_path}: layer(s) missing: {', '.join(missing)} (map '{self.map_name}')")
+        self._gpkg = GeoPackage(self.gpkg_path)  # is it a GeoPackage at all
+        self.projected_crs = self._gpkg.projected_crs()  # meta: the one thing every layer read needs
         self._tables: dict[str, _Table] = {}
+        self._failed: dict[str, MapFormatError] = {}  # layers that failed to read or validate, re-raised on use
         self._objects: dict[tuple[SemanticMapLayer, str], MapObject] = {}
         self._memo: dict[tuple, object] = {}
 
@@ -489,13 +500,55 @@ class MapAPI:
             raise ValueError(f"layer {layer.name} has no map objects; use one of {known}")
         return layer
 
+    def has_layer(self, name: str) -> bool:
+        """Whether the GeoPackage has this table (it is read, and validated, only when first used)."""
+        return self._gpkg.has_layer(name)
+
+    def check_layers(self, required=SCORING_TABLES) -> list[MapFormatError]:
+        """Read and validate the `required` layers (default: what scoring needs) and every other nuPlan layer the
+        file has; the errors found, one per failing layer (a missing required layer is a MapLayerMissing; a
+        missing optional one is not an error). Layers that pass stay cached for the queries."""
+        names = list(dict.fromkeys([*required, *(n for n in LAYER_SCHEMAS if self._gpkg.has_layer(n))]))
+        errors = []
+        for name in names:
+            try:
+                self._table(name)
+            except MapFormatError as error:
+                errors.append(error)
+        return errors
+
     def _table(self, name: str) -> _Table:
         table = self._tables.get(name)
         if table is None:
-            table = self._tables[name] = _Table(self._gpkg.read_layer(name, self.projected_crs))
-            if name == "lanes_polygons":
-                self._check_lane_fids(table)
+            table = self._load(name)
         return table
+
+    def _load(self, name: str) -> _Table:
+        """First use of a layer: read, validate, index; a failure is remembered and raised again on every use."""
+        error = self._failed.get(name)
+        if error is None:
+            try:
+                if not self._gpkg.has_layer(name):
+                    raise self._missing(name)
+                table = _Table(self._gpkg.read_layer(name, self.projected_crs))
+                if name == "lanes_polygons":
+                    self._check_lane_fids(table)
+                self._tables[name] = table
+                return table
+            except MapFormatError as failure:
+                error = self._failed[name] = failure
+        raise error.with_traceback(None)
+
+    def _missing(self, name: str) -> MapLayerMissing:
+        present = [layer for layer in LAYER_SCHEMAS if self._gpkg.has_layer(layer)]
+        use = f"; it is needed for {_TABLE_USES[name]}" if name in _TABLE_USES else ""
+        return MapLayerMissing(
+            f"{self.gpkg_path}: layer '{name}' is missing (map '{self.map_name}'){use}. "
+            f"The file has the layers: {', '.join(present) or 'none'}. "
+            "Layers are read only when a query needs them, so queries on the others still work; add the layer "
+            "(it may be empty) to answer this one.",
+            self.gpkg_path, name,
+        )
 
     def _check_lane_fids(self, table: _Table) -> None:
         for fid, lane_fid in zip(table.fids, table.ids("lane_fid")):

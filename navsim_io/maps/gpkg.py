@@ -4,6 +4,10 @@ This mirrors what nuplan-devkit gets from pyogrio (nuplan_map.md §2.2): the pri
 geometry is reprojected from its layer's srs_id to `meta.projectedCoordSystem`, and integer columns are read as
 nullable so that a NULL never turns ids into floats like "501.0" (§2.4). The header encoder lives here too, so the
 writer and the reader agree on one byte layout.
+
+Opening a file checks only that it is a GeoPackage; each layer is validated when it is read: a missing table raises
+MapLayerMissing, a NaN/infinite coordinate MapGeometryError, coordinates that do not fit the declared CRS (or
+become non-finite when reprojected) MapCrsError.
 """
 
 from __future__ import annotations
@@ -17,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from navsim_io.maps.crs import LayerCrs, reproject
-from navsim_io.maps.errors import MapFormatError
+from navsim_io.maps.crs import CoordinateProblem, LayerCrs, crs_label, first_non_finite, reproject
+from navsim_io.maps.errors import MapCrsError, MapFormatError, MapGeometryError, MapLayerMissing
 
 GPKG_MAGIC = b"GP"
 # Envelope type (flag bits 1-3) -> number of doubles: none, xy, xyz, xym, xyzm.
@@ -163,7 +167,8 @@ class GeoPackage:
     def meta(self) -> dict[str, str]:
         """The `meta` key/value table (registered as attributes or a plain table; both occur)."""
         if "meta" not in self._tables:
-            raise MapFormatError(f"{self.path}: layer 'meta' is missing (it holds projectedCoordSystem)")
+            raise MapLayerMissing(f"{self.path}: layer 'meta' is missing (it holds projectedCoordSystem)",
+                                  self.path, "meta")
         with self._connect() as connection:
             try:
                 rows = connection.execute("SELECT key, value FROM meta").fetchall()
@@ -180,10 +185,10 @@ class GeoPackage:
     def read_layer(self, name: str, target_crs: LayerCrs | None = None) -> GpkgLayer:
         """Read a feature table; geometries reprojected to `target_crs` (default: the meta projected CRS)."""
         if name not in self._tables:
-            raise MapFormatError(f"{self.path}: layer '{name}' is missing")
+            raise MapLayerMissing(f"{self.path}: layer '{name}' is missing", self.path, name)
         target_crs = target_crs or self.projected_crs()
         with self._connect() as connection:
-            geometry_column, layer_crs = self._geometry_column(connection, name)
+            geometry_column, srs_id, layer_crs = self._geometry_column(connection, name)
             table_info = connection.execute(f'PRAGMA table_info("{name}")').fetchall()
             primary_key = self._primary_key(name, table_info)
             attributes = [row[1] for row in table_info if row[1] not in (primary_key, geometry_column)]
@@ -191,11 +196,45 @@ class GeoPackage:
             rows = connection.execute(f'SELECT {selected} FROM "{name}"').fetchall()
         fids = self._fids(name, primary_key, rows)
         geometries = self._decode(name, geometry_column, fids, [row[1] for row in rows])
-        geometries = reproject(geometries, layer_crs, target_crs)
+        bad = first_non_finite(geometries)
+        if bad is not None:
+            raise MapGeometryError(
+                f"{self.path}: layer '{name}', fid {fids[bad[0]]}: column '{geometry_column}' holds the non-finite "
+                f"coordinate {bad[1]}; every coordinate of a map geometry must be a finite number", self.path, name)
+        try:
+            geometries = reproject(geometries, layer_crs, target_crs)
+        except CoordinateProblem as problem:
+            raise MapCrsError(self._crs_message(name, fids[problem.index], problem, srs_id, layer_crs, target_crs),
+                              self.path, name) from None
         columns = {column: [row[2 + i] for row in rows] for i, column in enumerate(attributes)}
         return GpkgLayer(self.path, name, fids, geometries, columns)
 
-    def _geometry_column(self, connection: sqlite3.Connection, name: str) -> tuple[str, LayerCrs]:
+    def _crs_message(self, name: str, fid: str, problem: CoordinateProblem, srs_id, declared: LayerCrs,
+                     target: LayerCrs) -> str:
+        kind = "a geographic CRS (lon/lat degrees)" if problem.geographic else "a projected CRS"
+        x, y = problem.xy
+        message = (f"{self.path}: layer '{name}' declares srs_id {srs_id} = {crs_label(declared)}, {kind}, but "
+                   f"fid {fid} has the coordinate ({x:.10g}, {y:.10g}), which {problem.reason}. ")
+        if problem.geographic and (abs(x) > 180 or abs(y) > 90) and abs(x) <= 90 and abs(y) <= 180:
+            what = ("x and y look swapped: GeoPackage stores x = longitude, y = latitude; rewrite the geometries "
+                    "in that order")
+        elif problem.geographic and (abs(x) > 180 or abs(y) > 90):
+            what = ("the numbers look like projected metres: if they are in the map's projected CRS "
+                    f"{crs_label(target)} (meta.projectedCoordSystem), set the layer's srs_id to ")
+            if target.epsg is not None:
+                what += (f"{target.epsg}: UPDATE gpkg_geometry_columns SET srs_id = {target.epsg} WHERE table_name = "
+                         f"'{name}'; and the same in gpkg_contents (gpkg_spatial_ref_sys needs a row for it)")
+            else:
+                what += "that CRS's srs_id in gpkg_geometry_columns and gpkg_contents"
+        elif problem.geographic:
+            what = ("check that x is the longitude and y the latitude (not swapped), and that the layer's srs_id in "
+                    "gpkg_geometry_columns / gpkg_contents is the CRS the numbers are really in")
+        else:
+            what = (f"fix the layer's srs_id (now {srs_id}) in gpkg_geometry_columns / gpkg_contents to the CRS "
+                    "the numbers are really in")
+        return message + "Probably the layer is mislabelled; " + what + "."
+
+    def _geometry_column(self, connection: sqlite3.Connection, name: str) -> tuple[str, int, LayerCrs]:
         row = connection.execute(
             "SELECT column_name, srs_id FROM gpkg_geometry_columns WHERE table_name = ?", (name,)
         ).fetchone()
@@ -208,11 +247,12 @@ class GeoPackage:
         ).fetchone()
         crs = None if srs is None else LayerCrs.from_srs_row(*srs)
         if srs_id in (0, -1) or crs is None or (crs.epsg is None and crs.definition.strip().lower() == "undefined"):
-            raise MapFormatError(
+            raise MapCrsError(
                 f"{self.path}: layer '{name}' has srs_id {srs_id}, which is not a defined CRS in "
-                "gpkg_spatial_ref_sys (nuplan-devkit fails on it with 'Cannot transform naive geometries')"
+                "gpkg_spatial_ref_sys (nuplan-devkit fails on it with 'Cannot transform naive geometries')",
+                self.path, name,
             )
-        return column, crs
+        return column, srs_id, crs
 
     def _primary_key(self, name: str, table_info: list) -> str:
         keys = [row[1] for row in table_info if row[5]]
@@ -250,7 +290,8 @@ class GeoPackage:
                     f"{self.path}: layer '{name}', fid {fids[index]}: column '{column}': {error}"
                 ) from None
         try:
-            return shapely.from_wkb(wkbs)
+            with np.errstate(invalid="ignore"):  # NaN coordinates are reported by read_layer, with their fid
+                return shapely.from_wkb(wkbs)
         except shapely.errors.GEOSException:
             for index, wkb in enumerate(wkbs):  # find the first bad one for the message
                 try:

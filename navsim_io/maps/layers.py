@@ -148,9 +148,18 @@ LAYER_SCHEMAS: dict[str, LayerSchema] = {
     )
 }
 
-# traffic_lights is harmless when missing (nuplan_map.md §3.1); every other schema layer is mandatory.
+# traffic_lights is harmless when missing (nuplan_map.md §3.1); the writer always writes every other schema layer.
+# The reader needs none of them up front: a layer is read when a query first needs it.
 OPTIONAL_LAYERS = frozenset({"traffic_lights"})
 MANDATORY_LAYERS = tuple(name for name in LAYER_SCHEMAS if name not in OPTIONAL_LAYERS)
+
+# The layers NAVSIM scoring reads (navsim_io.pdm: route roadblocks and their correction, lanes and centerline,
+# PDM drivable-area map with lane-connector polygons, intersections and carpark areas). A map holding only these
+# can be scored; tools/check_dataset.py requires them.
+SCORING_TABLES = (
+    "lane_groups_polygons", "lane_group_connectors", "lanes_polygons", "lane_connectors",
+    "gen_lane_connectors_scaled_width_polygons", "baseline_paths", "intersections", "carpark_areas",
+)
 
 # nuPlan NuPlanMap._vector_layer_mapping for the layers that have map objects (get_map_object / proximal).
 OBJECT_LAYER_TABLES: dict[SemanticMapLayer, str] = {

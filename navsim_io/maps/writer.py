@@ -37,7 +37,8 @@ page size, rows in input order, one transaction).
 
     Extra nuPlan columns listed in ``navsim_io.maps.layers.LAYER_SCHEMAS`` (e.g. ``lane_type_fid``,
     ``boundary_type_fid``) may be given; they are written when any record of the layer has them. Unknown columns
-    are an error (it catches typos). Polygons must be single, valid Polygons (TransFuser calls ``.exterior``).
+    are an error (it catches typos). Polygons must be single, valid Polygons (TransFuser calls ``.exterior``);
+    every coordinate must be finite.
     A ``meta`` table gets ``projectedCoordSystem = epsg:<crs_epsg>`` and ``geographicCoordSystem = epsg:4326``.
 
 ``write_maps_root(maps_root, maps, version="9.17.1964", crs_epsg=None)``
@@ -61,7 +62,7 @@ import numpy as np
 import shapely
 
 from navsim_io.maps.crs import srs_definition
-from navsim_io.maps.errors import MapFormatError
+from navsim_io.maps.errors import MapFormatError, MapGeometryError
 from navsim_io.maps.gpkg import encode_geometries
 from navsim_io.maps.layers import LAYER_SCHEMAS, MANDATORY_LAYERS, REQUIRED, SELF_FID, Column, LayerSchema
 from navsim_io.maps.roots import (
@@ -324,6 +325,8 @@ def _check_geometry(path: Path, tables: dict[str, _Table]) -> None:
                 raise MapFormatError(f"{where} is a {geometry.geom_type}; layer '{name}' holds single {expected}s")
             if geometry.is_empty or geometry.has_z:
                 raise MapFormatError(f"{where} must be non-empty and 2D")
+            if not np.isfinite(shapely.get_coordinates(geometry)).all():
+                raise MapGeometryError(f"{where} has a NaN or infinite coordinate", path, name)
             if expected == "Polygon" and not geometry.is_valid:
                 raise MapFormatError(f"{where} is an invalid polygon ({shapely.is_valid_reason(geometry)})")
             if expected == "LineString":
