@@ -1,4 +1,4 @@
-# DeMo-E2E++ at the paper setting (DESIGN.md §4.2): NAVSIM's TransFuser encoder + the decoupled DeMo planner.
+# DeMo-E2E++ at the paper setting (docs/model.md): NAVSIM's TransFuser encoder + the decoupled DeMo planner.
 # python tools/train_e2e.py config=configs/demo_e2e.yaml train.device=cuda
 agent: demo_e2e
 checkpoint_path: null

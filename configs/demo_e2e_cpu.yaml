@@ -7,7 +7,6 @@ weight_decay: 1.0e-4
 
 encoder:
   backbone_channels: [16, 32, 64, 128]   # narrow ResNets, one block per stage
-  backbone_stem_width: 16
   backbone_depths: [1, 1, 1, 1]
   camera_width: 256
   camera_height: 64

@@ -2,7 +2,7 @@
 
 Config (the agent YAML, see configs/demo_e2e.yaml): ``agent``, ``checkpoint_path``, ``encoder`` (TransFuser keys,
 e2e.encoder.TRANSFUSER_DEFAULTS), ``planner`` (e2e.planner.PLANNER_DEFAULTS), ``loss`` (``bev_weight``,
-``agent_weight`` and e2e.mode_losses.LOSS_DEFAULTS), ``lr``, ``weight_decay``.  Loss (DESIGN.md §4.2):
+``agent_weight`` and e2e.mode_losses.LOSS_DEFAULTS), ``lr``, ``weight_decay``.  Loss (docs/model.md, 'Losses'):
 L = w_bev L_bev + w_agent L_agent + w_ts L_ts + w_m L_m + w_final L_final, with TransFuser's BEV cross-entropy and
 Hungarian-matched agent terms (L_agent = BCE + box L1) and the planner's winner-take-all terms.
 """

@@ -1,6 +1,6 @@
 """TransFuser: image + LiDAR ResNet branches fused by four GPT blocks, a BEV FPN, and the perception decoder.
 
-A re-implementation of NAVSIM's `transfuser_backbone.py` / `transfuser_model.py` (navsim_format.md §4.4) with the
+A re-implementation of NAVSIM's `transfuser_backbone.py` / `transfuser_model.py` (docs/data_format.md) with the
 same module names, so that NAVSIM's published checkpoints load (see `e2e.agents.load_navsim_checkpoint`), and with
 the resolution and widths taken from the config, so that a small CPU model is the same code. `TransfuserEncoder`
 returns both TransFuser's own outputs (trajectory, agents, BEV map) and the tokens the DeMo planner consumes.
@@ -296,7 +296,7 @@ class TransfuserEncoder(nn.Module):
     """NAVSIM's TransfuserModel: backbone + perception decoder + heads, plus the planner-facing tokens.
 
     forward(features) -> {"trajectory", "agent_states", "agent_labels", "bev_semantic_map", "bev_tokens",
-    "status_token", "bev_feature_map", "agent_queries", "trajectory_query"} (shapes in CONTRACTS.md).
+    "status_token", "bev_feature_map", "agent_queries", "trajectory_query"} (docs/model.md, 'Encoder outputs').
     """
 
     def __init__(self, config: dict):

@@ -2,7 +2,7 @@
 
 Everything a model sees is produced here, so that the cache, training and evaluation use exactly one definition of
 the camera stitch, the LiDAR histogram, the ego status vector and the BEV semantic map
-(navsim_format.md §4.2-4.3, §4.7). Builders take the resolved agent config dict (see `e2e.encoder.transfuser_config`)
+(docs/data_format.md). Builders take the resolved agent config dict (see `e2e.encoder.transfuser_config`)
 and report the part of it they depend on in `cache_key()`, so the feature cache can tell when it is stale.
 """
 

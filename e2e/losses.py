@@ -1,4 +1,4 @@
-"""TransFuser's training loss (navsim_format.md §4.5): trajectory L1, Hungarian-matched agent boxes, BEV CE.
+"""TransFuser's training loss (docs/data_format.md): trajectory L1, Hungarian-matched agent boxes, BEV CE.
 
 The pieces are separate functions so that other agents (the DeMo planner) reuse the same detection and BEV terms.
 """

@@ -1,4 +1,4 @@
-"""DeMo planner losses (DESIGN.md §4.2): L_ts on the state-consistency trajectory, winner-take-all L_m on the
+"""DeMo planner losses (docs/model.md, 'Losses'): L_ts on the state-consistency trajectory, winner-take-all L_m on the
 mode-localization modes and L_final on every hybrid cascade layer.
 
 Winner-take-all: only the mode nearest the ground truth (mean xy distance over the poses) is regressed, so the

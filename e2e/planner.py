@@ -1,4 +1,4 @@
-"""DeMo-E2E++ decoupled planner (DESIGN.md §4.2): state-consistency queries, mode-localization queries and their
+"""DeMo-E2E++ decoupled planner (docs/model.md): state-consistency queries, mode-localization queries and their
 hybrid coupling, refined in cascade with deformable attention over the dense TransFuser BEV.
 
 Consumes the TransFuser encoder's output dict (``bev_tokens`` (B, 64, C), ``bev_feature_map`` (B, 64, 64, 64),

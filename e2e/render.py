@@ -1,6 +1,6 @@
 """Plans drawn where people look at them: on the front cameras and in a bird's-eye view, plus report grids.
 
-Users ask for exactly this and NAVSIM only half provides it (user_pain.md §12): the predicted trajectory projected
+Users ask for exactly this and NAVSIM only half provides it: the predicted trajectory projected
 onto CAM_F0 (and the L0|F0|R0 stitch the model sees), all modes of a multi-modal planner faded and the chosen one
 bold, the ground truth alongside, and a BEV plot with map polygons, boxes and trajectories. Images are RGB uint8
 (H, W, 3), as read by navsim_io.sensors.read_jpeg; `write_png` converts for OpenCV.

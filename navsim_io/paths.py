@@ -1,6 +1,6 @@
 """Where a dataset lives: explicit paths, then NAVSIM's environment variables, then the synthetic default.
 
-NAVSIM users already have OPENSCENE_DATA_ROOT / NUPLAN_MAPS_ROOT / NAVSIM_EXP_ROOT set (navsim_format.md §1.1);
+NAVSIM users already have OPENSCENE_DATA_ROOT / NUPLAN_MAPS_ROOT / NAVSIM_EXP_ROOT set (docs/data_format.md);
 honouring them means a real download works with no flags, while a fresh clone with nothing set falls back to the
 synthetic dataset, which has the same tree:
 

@@ -12,7 +12,7 @@ from e2e.data import CacheOnlyDataset, build_feature_cache, collate
 from e2e.training import CHECKPOINT_FORMAT, save_checkpoint
 from navsim_io.scene import SensorConfig, Trajectory
 
-# NAVSIM's TransfuserModel submodules (navsim_format.md §4.4) and a sample of full parameter names.
+# NAVSIM's TransfuserModel submodules (docs/data_format.md) and a sample of full parameter names.
 NAVSIM_TOP_LEVEL = {"_backbone", "_keyval_embedding", "_query_embedding", "_bev_downscale", "_status_encoding",
                     "_bev_semantic_head", "_tf_decoder", "_agent_head", "_trajectory_head"}
 NAVSIM_NAMES = [

@@ -245,7 +245,7 @@ def test_other_trajectory_samplings_are_scored(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# v2: two-frame extended comfort pairs consecutive frames of a log after all are scored (pdm_score.md §6.7).
+# v2: two-frame extended comfort pairs consecutive frames of a log after all are scored (docs/pdm_score.md).
 #   logA: a0 (t = 0), a1 (0.5), a2 (1.0), a3 (1.5, agent fails), a4 (2.0), a5 (2.5), s0 (3.0, SYNTHETIC)
 #   logB: b0 (0.25), alone in its log although within 0.55 s of a0 and a1
 # Pairs: a1<-a0 (same plan: EC 1), a2<-a1 (a braking plan after a cruising one: EC 0), a5<-a4 (EC 1); a0, a4

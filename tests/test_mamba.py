@@ -133,6 +133,6 @@ def test_standard_init_and_parameter_counts():
         assert torch.equal(branch.D, torch.ones(256))
         assert branch.dt_proj.weight.abs().max() <= 8 ** -0.5
     assert mixer.backward_ssm.A_log is not mixer.forward_ssm.A_log
-    # planners.md §4.1: 116,480 per unidirectional mixer at C = 128, +18,176 for the backward direction.
+    # docs/model.md: 116,480 per unidirectional mixer at C = 128, +18,176 for the backward direction.
     assert sum(p.numel() for p in Mamba(128).parameters()) == 116_480
     assert sum(p.numel() for p in mixer.parameters()) == 116_480 + 18_176

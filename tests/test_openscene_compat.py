@@ -1,9 +1,9 @@
 """Real-format compatibility: inputs shaped the way OpenScene's converter, NAVSIM's repo and nuPlan write them.
 
 Nothing here uses the project's writers: log pickles are plain `pickle.dump`s of dicts built the way
-`create_openscene_metadata.py` builds them (navsim_format.md §2), PCDs are hand-written with mixed SIZE/TYPE,
+`create_openscene_metadata.py` builds them (docs/data_format.md), PCDs are hand-written with mixed SIZE/TYPE,
 split YAMLs are copies of NAVSIM's layout, and the map is a GeoPackage written with raw sqlite3 the way GDAL writes
-nuPlan's files (lon/lat storage, `geom` column, extra columns, TEXT and INTEGER id columns; nuplan_map.md §2-3).
+nuPlan's files (lon/lat storage, `geom` column, extra columns, TEXT and INTEGER id columns; docs/map_format.md).
 The readers, the scene layer, the dataset checker, the map API and the metric-cache builder must accept them and
 give the right numbers.
 """
@@ -342,7 +342,7 @@ def _lonlat(geometry):
     return shapely.transform(geometry, to_lonlat)
 
 
-# Real-file schema (nuplan_map.md §3.2): declared types; id FKs are INTEGER in some tables and TEXT in others.
+# Real-file schema (docs/map_format.md): declared types; id FKs are INTEGER in some tables and TEXT in others.
 _LAYERS = {
     "lanes_polygons": ("POLYGON", [("lane_fid", "INTEGER"), ("lane_group_fid", "TEXT"), ("lane_index", "MEDIUMINT"),
                                    ("left_boundary_fid", "TEXT"), ("right_boundary_fid", "TEXT"),
@@ -507,7 +507,7 @@ def test_real_gpkg_map_api(tmp_path, envelope):
 
 
 def test_real_gpkg_null_stop_line_text_and_float_ids(tmp_path):
-    """nuplan_map.md §8: real connectors without lights may hold NULL traffic_light_stop_line_fids; ids read back
+    """docs/map_format.md: real connectors without lights may hold NULL traffic_light_stop_line_fids; ids read back
     as REAL (501.0) still resolve."""
     rows = _map_rows()
     connector = list(rows["lane_connectors"][0])

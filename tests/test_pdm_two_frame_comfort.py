@@ -1,4 +1,4 @@
-"""Two-frame extended comfort (NAVSIM v2 EC, pdm_score.md §6.4/§6.6) against hand-computed values.
+"""Two-frame extended comfort (NAVSIM v2 EC, docs/pdm_score.md) against hand-computed values.
 
 Signals are chosen so that the Savitzky-Golay features are known in closed form: a constant is smoothed to itself,
 a linear acceleration a0 + s*t (p2 fits it exactly; the even window 8 evaluates it half a sample late) has

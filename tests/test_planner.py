@@ -1,4 +1,4 @@
-"""DeMoPlanner on random tensors with the encoder contract's shapes (CONTRACTS.md), tiny sizes."""
+"""DeMoPlanner on random tensors with the encoder contract's shapes (docs/model.md, 'Encoder outputs'), tiny sizes."""
 
 import math
 

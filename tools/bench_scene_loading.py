@@ -1,4 +1,4 @@
-"""Benchmark SceneLoader: scenes/s without sensors and with the 3 front cameras + LiDAR (DESIGN.md §7 targets).
+"""Benchmark SceneLoader: scenes/s without sensors and with the 3 front cameras + LiDAR.
 
     python tools/bench_scene_loading.py                          # 4 logs x 60 frames, 480x270 cameras, 30k points
     python tools/bench_scene_loading.py logs=8 frames=100 width=1920 height=1080 runs=3

@@ -1,6 +1,6 @@
 """The nuPlan maps-root layout: `<map_version>.json`, `<location>/<version>/map.gpkg`, location names and aliases.
 
-nuplan-devkit resolves a map through the JSON's per-location "version" (nuplan_map.md §1); NAVSIM hard-codes the
+nuplan-devkit resolves a map through the JSON's per-location "version" (docs/map_format.md); NAVSIM hard-codes the
 map version "nuplan-maps-v1.0" and the four location names, and its scenario code maps "las_vegas" to the Vegas map.
 """
 
@@ -18,7 +18,7 @@ MAP_LOCATIONS = ("sg-one-north", "us-ma-boston", "us-nv-las-vegas-strip", "us-pa
 # NavSimScenario's remap (navsim_scenario.py:61).
 MAP_LOCATION_ALIASES = {"las_vegas": "us-nv-las-vegas-strip"}
 
-# meta.projectedCoordSystem of the real maps (nuplan_map.md §2.3).
+# meta.projectedCoordSystem of the real maps (docs/map_format.md, 'Coordinate reference systems').
 LOCATION_UTM_EPSG = {
     "sg-one-north": 32648,
     "us-ma-boston": 32619,

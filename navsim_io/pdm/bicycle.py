@@ -1,4 +1,4 @@
-"""NAVSIM's batched kinematic bicycle model (pdm_score.md §3.3): first-order command lags + Euler steps."""
+"""NAVSIM's batched kinematic bicycle model (docs/pdm_score.md): first-order command lags + Euler steps."""
 
 from __future__ import annotations
 

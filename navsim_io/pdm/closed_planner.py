@@ -3,7 +3,7 @@
 Given the route centerline (in `PDMWorld`), it unrolls 3 lateral paths (centerline, -1 m, +1 m) x 5 IDM target
 speeds against a constant-velocity forecast of the t = 0 objects (+ red lights on the route), simulates the 15
 proposals with the LQR tracker, scores them with the PDM scorer of the metric version and extends the winner's
-UNSIMULATED IDM path to 5 s (pdm_score.md §2.3). NAVSIM's quirks are kept: the leading agent is refreshed only at
+UNSIMULATED IDM path to 5 s (docs/pdm_score.md). NAVSIM's quirks are kept: the leading agent is refreshed only at
 even steps (so the first step brakes at -3 m/s^2 against an all-zero "leader"), the leader array is shared by the
 five proposals of a path within a step, and the t = 0 pose is the path point nearest the rear axle. The
 unroll itself is compiled (`navsim_io.pdm.idm_unroll`); the corridor search and the scoring stay here.

@@ -1,4 +1,4 @@
-"""nuPlan/NAVSIM comfort checks on simulated states (pdm_score.md §4.7 and §6.4 HC).
+"""nuPlan/NAVSIM comfort checks on simulated states (docs/pdm_score.md, 'Comfort (C)', 'History comfort (HC)').
 
 Six Savitzky-Golay filtered signals must stay strictly inside nuPlan's bounds at every sample. The two NAVSIM
 versions differ only in window lengths (v1.1 passes the horizon length at four call sites, v2 keeps the defaults
@@ -99,7 +99,7 @@ def is_comfortable(states: np.ndarray, version: str = "v1.1") -> np.ndarray:
     return comfort_checks(states, version).all(axis=-1).astype(np.float64)
 
 
-# Two-frame extended comfort (EC, NAVSIM v2; pdm_score.md §6.4): the simulated ego motion of a frame and of the
+# Two-frame extended comfort (EC, NAVSIM v2; docs/pdm_score.md): the simulated ego motion of a frame and of the
 # frame ~0.5 s earlier must agree where they overlap in absolute time. Thresholds on the RMS feature difference.
 EC_MAX_RMS_ACCELERATION = 0.7  # m/s^2
 EC_MAX_RMS_JERK = 0.5  # m/s^3

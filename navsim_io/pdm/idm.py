@@ -1,4 +1,4 @@
-"""PDM-Closed's batched IDM longitudinal policy (pdm_score.md §2.3 step 6), NAVSIM's constants and quirks.
+"""PDM-Closed's batched IDM longitudinal policy (docs/pdm_score.md, 'PDM-Closed'), NAVSIM's constants and quirks.
 
 The acceleration exponent is 10 (not the textbook 4) and the step is explicit Euler without clamping the speed.
 """

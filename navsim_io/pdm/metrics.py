@@ -1,4 +1,4 @@
-"""The PDM sub-metrics shared by NAVSIM v1.1 and v2 (pdm_score.md §4, §6.3), vectorized over proposals x time.
+"""The PDM sub-metrics shared by NAVSIM v1.1 and v2 (docs/pdm_score.md), vectorized over proposals x time.
 
 Inputs are simulated states (P, T, 11), their footprints (P, T, 5, 2) (`ego.footprint_coords`), a `DrivableMap`
 and an `Observation`. NAVSIM loops over time steps and tokens with a per-proposal ignore list; here the same

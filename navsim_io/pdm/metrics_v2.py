@@ -1,4 +1,4 @@
-"""Metrics and rules that only NAVSIM v2 (EPDMS, navsim main) has (pdm_score.md §6).
+"""Metrics and rules that only NAVSIM v2 (EPDMS, navsim main) has (docs/pdm_score.md, 'What v2 changes').
 
 TLC (red-light polygons per 10 Hz step), LK (20 consecutive steps > 0.5 m off the centerline outside
 intersections), HC (comfort over the logged past + the simulation), the log-replay removal of tracks overlapping

@@ -1,4 +1,4 @@
-"""The 10 Hz ground-truth observation that NAVSIM's metric cache builds from the 2 Hz annotations (§2.2).
+"""The 10 Hz ground-truth observation that NAVSIM's metric cache builds from the 2 Hz annotations (docs/pdm_score.md).
 
 Quirks kept on purpose, because they change scores: frames get nominal times 0.5*k; an object is interpolated
 only between its first and last sighting (never extrapolated, gaps bridged linearly); an object seen in a single

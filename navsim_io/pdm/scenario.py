@@ -1,6 +1,6 @@
 """Scenario JSON (hand-made or exported PDM-score situations) -> PDMWorld + candidate trajectory.
 
-The format is documented in the scenarios' README (tests/data/scenarios/README.md): ego state (global, rear
+The format is documented in docs/scenario_format.md: ego state (global, rear
 axle), candidate and optional reference in the ego-local frame, GT agents as box-centre states, a map reduced to
 polygons + centerline + route lane ids, and the v2 extras (ego history, human trajectory, traffic lights).
 """

@@ -119,7 +119,7 @@ def weighted_score(sub: dict, metric: str) -> np.ndarray:
 
 
 def extended_score(sub: dict, two_frame_comfort=None) -> np.ndarray:
-    """v2 EPDMS: NC*DAC*DDC*TLC * (5EP + 5TTC + 2LK + 2HC + 2EC) / 16 (pdm_score.md §6.6, `compute_final_scores`).
+    """v2 EPDMS: NC*DAC*DDC*TLC * (5EP + 5TTC + 2LK + 2HC + 2EC) / 16 (docs/pdm_score.md, 'Aggregation: EPDMS v2').
 
     Where EC is NaN or not given (a single frame, the first frame of a log) its weight is 0: denominator 14.
     """

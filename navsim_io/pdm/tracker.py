@@ -1,4 +1,4 @@
-"""NAVSIM's batched LQR trajectory tracker (pdm_score.md §3.2).
+"""NAVSIM's batched LQR trajectory tracker (docs/pdm_score.md, 'LQR tracker').
 
 The reference poses are first fitted (batched numpy) with regularised least squares to a velocity and a curvature
 profile; at every step a one-step longitudinal LQR picks the acceleration and a 10-step lateral LQR the steering

@@ -1,4 +1,4 @@
-"""From a planner's poses to the 41 reference poses that NAVSIM's simulator tracks (pdm_score.md §3.1).
+"""From a planner's poses to the 41 reference poses that NAVSIM's simulator tracks (docs/pdm_score.md).
 
 NAVSIM turns the ego-local poses into global EgoStates, prepends the true t = 0 state and samples the
 resulting `InterpolatedTrajectory` at t = 0, 0.1, ..., 4.0 s (clipped to its span): x and y linearly in time, the

@@ -1,4 +1,4 @@
-"""Route centerline and the 4-way driving command, computed the way OpenScene does (navsim_format.md §2.4).
+"""Route centerline and the 4-way driving command, computed the way OpenScene does (docs/data_format.md).
 
 OpenScene: find the ego's lane on the route, search the route's lanes (up to 30 roadblocks) for the path that
 gets furthest along the route, project the ego onto that centerline, look 20 m ahead and express the target in

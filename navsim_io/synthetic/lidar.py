@@ -1,6 +1,6 @@
 """Merged LiDAR of the synthetic world: beams cast against the flat ground and every box part.
 
-NAVSIM's merged cloud comes from 5 sensors and is already in the ego frame (navsim_format.md §2.5); here one
+NAVSIM's merged cloud comes from 5 sensors and is already in the ego frame (docs/data_format.md); here one
 spinning sensor on the roof provides the rings, and `lidar_info` records which of 5 azimuth sectors (standing in
 for the 5 sensors) a point came from. Ground returns take their intensity from the surface raster (paint is
 bright, asphalt dark), box returns from their category; ranges get a little Gaussian noise and a few beams drop.

@@ -21,7 +21,7 @@ from navsim_io.synthetic import polyline as pl
 
 LOCATIONS = ("us-nv-las-vegas-strip", "us-ma-boston", "us-pa-pittsburgh-hazelwood", "sg-one-north")
 
-# nuPlan StopLineType.TRAFFIC_LIGHT and boundary_type_fid values (nuplan_map.md §3.2).
+# nuPlan StopLineType.TRAFFIC_LIGHT and boundary_type_fid values (docs/map_format.md, 'Layers and columns').
 STOP_LINE_TRAFFIC_LIGHT = 2
 BOUNDARY_DASHED_WHITE = 0
 BOUNDARY_SOLID_WHITE = 2

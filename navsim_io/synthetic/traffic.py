@@ -16,7 +16,7 @@ from navsim_io.synthetic import polyline as pl
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import STOP_LINE_FROM_END, Town
 
-# nuPlan categories (navsim_format.md §2.3) with (length, width, height) ranges.
+# nuPlan categories (docs/data_format.md, 'Box annotations') with (length, width, height) ranges.
 SIZES = {
     "vehicle": ((4.2, 5.2), (1.8, 2.1), (1.45, 1.9)),
     "bicycle": ((1.7, 1.9), (0.55, 0.7), (1.6, 1.8)),
