@@ -1,7 +1,7 @@
 """Agents: NAVSIM's `AbstractAgent` interface, the TransFuser / Latent TransFuser and ego-status MLP baselines, and the
 registry every tool builds agents from (`build_agent(name, config)`).
 
-The interface mirrors NAVSIM's method for method (navsim_format.md §5.1) so that a NAVSIM agent ports in minutes,
+The interface mirrors NAVSIM's method for method (docs/data_format.md) so that a NAVSIM agent ports in minutes,
 and the baselines keep NAVSIM's parameter names so that its published Lightning checkpoints (`agent.<param>` keys)
 load through `initialize()` unchanged.
 """
@@ -83,10 +83,14 @@ class AbstractAgent(nn.Module, ABC):
 
 
 def load_if_given(agent: nn.Module, checkpoint_path: str | None) -> None:
-    """An agent's `initialize`: strict load of `checkpoint_path` when one is set (shared with DeMoE2EAgent)."""
-    # Our checkpoints, NAVSIM's Lightning .ckpt ("agent." stripped) and bare state dicts; every key must match.
+    """An agent's `initialize`: strict load of `checkpoint_path` when one is set (shared with DeMoE2EAgent).
+
+    Our checkpoints, NAVSIM's Lightning .ckpt ("agent." stripped) and bare state dicts; every key must match. Any
+    problem with the file (missing, truncated, unsafe, mismatching) raises e2e.training.CheckpointError naming it.
+    """
     if checkpoint_path:
-        load_weights(agent, checkpoint_path, strict=True)
+        load_weights(agent, checkpoint_path, strict=True, key="checkpoint_path",
+                     strict_hint="the checkpoint must be of this agent with the same model config")
 
 
 def _split_common(config: dict) -> tuple[str | None, dict]:

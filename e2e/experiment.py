@@ -14,13 +14,14 @@ Layout of `<exp_root>/<name>/`:
 from __future__ import annotations
 
 import json
+import os
 import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any, Mapping
 
-from navsim_io.config import dump_config
+from navsim_io.config import ConfigError, dump_config
 from navsim_io.paths import DatasetPaths
 from navsim_io.pdm.evaluation import git_commit, package_versions
 from navsim_io.fileio import atomic_write_bytes
@@ -59,6 +60,39 @@ def write_text_atomic(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def safe_experiment_name(name: Any, root: str | Path, key: str = "name") -> str:
+    """`name` as a directory name directly under `root`, or ConfigError naming `key`.
+
+    Refused: non-strings (an int such as 2024 is taken as its digits), empty names, path separators, '.' / '..',
+    a leading '~', control characters, and a name whose resolved path (symlinks followed) leaves `root`, so that
+    no experiment writes outside exp_root."""
+    if isinstance(name, int) and not isinstance(name, bool):
+        name = str(name)
+    if not isinstance(name, str):
+        raise ConfigError(f"{key} must be a plain directory name (a string), got {name!r}")
+    separators = {"/", "\\", os.sep, os.altsep or "/"}
+    problem = None
+    if not name.strip():
+        problem = "it is empty"
+    elif any(sep in name for sep in separators):
+        problem = "it contains a path separator"
+    elif name in (".", ".."):
+        problem = "it is '.' or '..'"
+    elif name.startswith("~"):
+        problem = "it starts with '~'"
+    elif any(ord(ch) < 32 or ord(ch) == 127 for ch in name):
+        problem = "it contains control characters"
+    else:
+        base = Path(root).expanduser().resolve()
+        target = (base / name).resolve()
+        if target.parent != base:
+            problem = f"it resolves to {target}, outside {base}"
+    if problem:
+        raise ConfigError(f"{key}={name!r} must be a single plain directory name under exp_root ({problem}); "
+                          f"choose e.g. {key}=my_run")
+    return name
+
+
 class Experiment:
     """Paths of one run's directory; `prepare` writes config.yaml and metadata.json."""
 
@@ -66,10 +100,11 @@ class Experiment:
         self.dir = Path(directory)
 
     @classmethod
-    def named(cls, name: str, root: str | Path | None = None) -> "Experiment":
-        if not name or "/" in name or name in (".", ".."):
-            raise ValueError(f"experiment name must be a plain directory name, got '{name}'")
-        return cls((Path(root) if root is not None else experiment_root()) / name)
+    def named(cls, name: str, root: str | Path | None = None, key: str = "name") -> "Experiment":
+        """`<root>/<name>` (root: experiment_root()); `name` must be one plain path component that stays inside
+        root (ConfigError naming `key` otherwise)."""
+        root = Path(root) if root is not None else experiment_root()
+        return cls(root / safe_experiment_name(name, root, key))
 
     @property
     def config_path(self) -> Path:

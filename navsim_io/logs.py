@@ -1,6 +1,6 @@
 """Per-log pickles of NAVSIM/OpenScene (`navsim_logs/<split>/<log_name>.pkl`): schema, validated read, write.
 
-A log is a time-ordered list of frame dicts with the OpenScene v1.1 keys (navsim_format.md §2). Bad data is found
+A log is a time-ordered list of frame dicts with the OpenScene v1.1 keys (docs/data_format.md). Bad data is found
 here, at read time, and reported as the first bad field with file, log, frame index and token, instead of as a
 KeyError deep inside a training job. The reader accepts what real downloads contain (any float width for float
 arrays, lists or arrays for short vectors, no `anns` in private test sets); the writer is strict so that what we
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import math
 import pickle
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -33,6 +34,10 @@ LIDAR_CHANNEL = "MergedPointCloud"  # sensor_blobs sub-folder of the merged poin
 
 class LogFormatError(ValueError):
     """A log pickle that does not follow the OpenScene schema; the message names file, log, frame, token, field."""
+
+
+class DuplicateTokenError(LogFormatError):
+    """A frame token found in two log files of one split (NAVSIM keys scenes by token: one would silently win)."""
 
 
 # ----------------------------------------------------------------------------------------------------- validation
@@ -87,23 +92,37 @@ def _array_checker(shape: tuple, kind: str, strict_dtype: str):
                 v.ndim == len(shape) and all(s is None or s == d for s, d in zip(shape, v.shape)))
             if ok_kind and ok_shape:
                 if kind == "f" and not np.isfinite(v).all():
-                    return f"contains non-finite values ({_describe(v)})"
+                    bad = np.argwhere(~np.isfinite(v))
+                    return (f"contains non-finite values ({_describe(v)}: {len(bad)} of {v.size}, first at index "
+                            f"{tuple(int(i) for i in bad[0])} = {v[tuple(bad[0])]})")
                 return None
         want = f"{strict_dtype if strict else ('float' if kind == 'f' else 'int')} ndarray of shape {shape}"
         return f"expected {want}, got {_describe(v)}"
     return check
 
 
+def _finite_reals(values) -> bool:
+    """All of a short sequence of reals finite (a Python int beyond float range counts as not finite)."""
+    try:
+        return all(math.isfinite(x) for x in values)
+    except OverflowError:
+        return False
+
+
 def _real_vector_checker(length: int):
-    """Checker for a short float vector stored as a list (real data) or an ndarray."""
+    """Checker for a short float vector stored as a list (real data) or an ndarray; values must be finite."""
     def check(v, strict):
         want = f"list of {length} floats"
         if isinstance(v, np.ndarray):
             if strict or v.shape != (length,) or v.dtype.kind not in "fiu":
                 return f"expected {want}, got {_describe(v)}"
+            if v.dtype.kind == "f" and not np.isfinite(v).all():
+                return f"contains non-finite values ({v.tolist()})"
             return None
         if not isinstance(v, (list, tuple)) or len(v) != length or not all(_is_real(x) for x in v):
             return f"expected {want}, got {_describe(v)}"
+        if not _finite_reals(v):
+            return f"contains non-finite values ({list(v)})"
         return None
     return check
 
@@ -223,7 +242,7 @@ _SCHEMA = {
     "anns": _check_anns,
 }
 FRAME_KEYS = tuple(_SCHEMA)  # every key the OpenScene v1.1 converter writes
-# Keys NAVSIM itself reads (navsim_format.md §2); a real log must have them. `anns` is absent in private test sets.
+# Keys NAVSIM itself reads (docs/data_format.md); a real log must have them. `anns` is absent in private test sets.
 NAVSIM_KEYS = ("token", "timestamp", "log_name", "scene_token", "map_location", "roadblock_ids", "lidar_path",
                "ego2global_translation", "ego2global_rotation", "ego_dynamic_state", "traffic_lights",
                "driving_command", "cams")
@@ -303,6 +322,7 @@ def read_log(path) -> list[dict]:
         raise LogFormatError(f"{path}: expected a list of frame dicts, got {_describe(frames)}")
     log_name = path.stem
     seen: set[str] = set()
+    previous_timestamp = None
     for index, frame in enumerate(frames):
         try:
             validate_frame(frame, log_name, index)
@@ -312,6 +332,12 @@ def read_log(path) -> list[dict]:
             raise LogFormatError(f"{path}: log {log_name}, frame {index} token {frame['token']}: "
                                  "field 'token' duplicates an earlier frame's token")
         seen.add(frame["token"])
+        timestamp = frame["timestamp"]
+        if previous_timestamp is not None and timestamp <= previous_timestamp:
+            raise LogFormatError(f"{path}: log {log_name}, frame {index} token {frame['token']}: field 'timestamp' "
+                                 f"{timestamp} is not after frame {index - 1}'s {previous_timestamp} (the frames "
+                                 "of a log must be in strictly increasing time order)")
+        previous_timestamp = timestamp
         anns = frame.get("anns")
         if anns is not None and anns["gt_names"].dtype.kind != "U" and anns["gt_names"].size == 0:
             anns["gt_names"] = np.zeros(0, dtype="<U1")
@@ -319,6 +345,24 @@ def read_log(path) -> list[dict]:
             boxes = anns["gt_boxes"]
             boxes[:, 6] = wrap_angle(boxes[:, 6])
     return frames
+
+
+def register_tokens(seen: dict[str, str], frames: Sequence[dict], source) -> None:
+    """Record the frame tokens of one log (read from `source`, a file path) in `seen` (token -> source).
+
+    A NAVSIM split keys scenes by frame token, so a token must be unique across all its logs; a token already
+    recorded from another log raises DuplicateTokenError naming both files, an example token and the count.
+    Call once per log with the same `seen` dict; the check is set arithmetic, not a per-frame Python loop.
+    """
+    tokens = [frame["token"] for frame in frames]
+    clash = seen.keys() & tokens
+    if clash:
+        index, token = next((i, t) for i, t in enumerate(tokens) if t in clash)
+        raise DuplicateTokenError(
+            f"{source}: frame {index} token {token}: field 'token' is also a frame token of {seen[token]} "
+            f"({len(clash)} of this log's {len(tokens)} tokens are in earlier logs); a frame token must be unique "
+            "across a split, remove the duplicate log file")
+    seen.update(dict.fromkeys(tokens, str(source)))
 
 
 def write_log(path, frames: Sequence[dict]) -> None:

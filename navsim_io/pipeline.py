@@ -17,7 +17,8 @@ import traceback
 from pathlib import Path
 from typing import Callable
 
-from navsim_io.config import ConfigError
+from navsim_io.config import ConfigError, check_int
+from navsim_io.fileio import atomic_write_bytes
 from navsim_io.paths import DatasetPaths
 
 # The config keys these functions read, with the evaluator's defaults; tools embed them in their own configs.
@@ -39,15 +40,22 @@ SPLIT_DEFAULTS = {
 def ensure_synthetic_dataset(root: Path) -> None:
     """The one hook to the synthetic world: generate the default dataset the first time a command needs it.
 
-    A dataset already at `root` (whatever preset made it) is used as it is, never regenerated.
+    A dataset already at `root` (whatever preset made it) is used as it is, never regenerated. A synthetic
+    generation that did not finish there (its synthetic_dataset.partial stamp without the completion stamp
+    synthetic_dataset.json, which the generator writes last) is no dataset: it is generated again, with a message.
     """
-    if (root / "navsim_logs").is_dir():
+    unfinished = (root / "synthetic_dataset.partial").exists() and not (root / "synthetic_dataset.json").is_file()
+    if (root / "navsim_logs").is_dir() and not unfinished:
         return
     try:
         from navsim_io.synthetic import ensure_dataset
     except ImportError as exc:
         raise ConfigError(f"no dataset at {root} and the synthetic generator is unavailable ({exc}); "
                           f"pass data_root= or set OPENSCENE_DATA_ROOT") from None
+    if unfinished:
+        print(f"[synthetic] {root} holds an unfinished synthetic generation (interrupted, or still running in "
+              f"another process: synthetic_dataset.partial, no synthetic_dataset.json); generating it again "
+              f"(or waiting for that process)", flush=True)
     ensure_dataset(root, "default")
 
 
@@ -75,15 +83,58 @@ def open_split(cfg: dict, paths: DatasetPaths, sensor_config=None):
     from navsim_io.pdm.cache_builder import LoaderSpec
     from navsim_io.splits import read_split
 
+    max_scenes = check_int(cfg["max_scenes"], "option 'max_scenes'", minimum=1, optional=True)
     data_split, scene_filter = read_split(paths.splits_dir, cfg["split"])
-    if cfg["max_scenes"] is not None:
-        scene_filter = dataclasses.replace(scene_filter, max_scenes=int(cfg["max_scenes"]))
+    if max_scenes is not None:
+        scene_filter = dataclasses.replace(scene_filter, max_scenes=max_scenes)
     spec = LoaderSpec(paths.data_root / "navsim_logs" / data_split, paths.data_root / "sensor_blobs" / data_split,
                       scene_filter, paths.maps_root)
     loader = spec.open(sensor_config)
     if not loader.tokens:
         raise ConfigError(f"split '{cfg['split']}' has no scenes in {spec.data_path} (wrong data_root or split?)")
     return spec, loader
+
+
+def split_tokens_not_found(spec, loader) -> dict[str, str]:
+    """token -> why, for every token the split's filter lists that the loader has no scene of.
+
+    Empty when the split lists no tokens or `max_scenes` cuts it short. The logs are read once more only when
+    some tokens are missing, to tell a token in no log from one whose window the filter drops.
+    """
+    scene_filter = spec.scene_filter
+    if scene_filter.tokens is None or scene_filter.max_scenes is not None:
+        return {}
+    present = set(loader.tokens)
+    missing = [t for t in dict.fromkeys(scene_filter.tokens) if t not in present]
+    if not missing:
+        return {}
+    from navsim_io.logs import read_log
+
+    remaining, found_in = set(missing), {}
+    for path in sorted(Path(spec.data_path).glob("*.pkl")):
+        try:
+            frames = read_log(path)
+        except Exception:  # unreadable logs are reported by the loader / check_dataset, not here
+            continue
+        for frame in frames:
+            if frame["token"] in remaining:
+                found_in[frame["token"]] = path.stem
+                remaining.discard(frame["token"])
+        if not remaining:
+            break
+    wanted_logs = None if scene_filter.log_names is None else set(scene_filter.log_names)
+    reasons = {}
+    for token in missing:
+        log = found_in.get(token)
+        if log is None:
+            reasons[token] = f"token not found in any log (of {spec.data_path})"
+        elif wanted_logs is not None and log not in wanted_logs:
+            reasons[token] = f"token is a frame of log {log}, which the split's log_names leave out"
+        else:
+            reasons[token] = (f"token is a frame of log {log} but the current frame of no scene under the split's "
+                              f"filter (too near the log's start or end, off the frame_interval grid, or no route "
+                              f"with has_route)")
+    return reasons
 
 
 def merged_sensor_config(configs):
@@ -123,13 +174,17 @@ def rebuild_command(cfg: dict, root: Path) -> str:
 def prepare_cache(cfg: dict, paths: DatasetPaths, spec, loader):
     """Open the split's metric cache (tied to this dataset), building entries that are absent or stale."""
     from navsim_io.pdm.cache_builder import build_metric_cache
-    from navsim_io.pdm.metric_cache import MetricCache
+    from navsim_io.pdm.metric_cache import MetricCache, MetricCacheMetricError
 
+    workers = check_int(cfg["workers"], "option 'workers'", minimum=1)
     root = cache_root(cfg, paths)
     cache = MetricCache(root, rebuild_hint=rebuild_command(cfg, root), metric=cfg["metric"],
                         dataset=dataset_id(paths.data_root))
-    report = build_metric_cache(spec, cache, loader.tokens, workers=int(cfg["workers"]),
-                                force=bool(cfg["force_cache"]), progress=bool(cfg["progress"]), loader=loader)
+    try:
+        report = build_metric_cache(spec, cache, loader.tokens, workers=workers, force=bool(cfg["force_cache"]),
+                                    progress=bool(cfg["progress"]), loader=loader)
+    except MetricCacheMetricError as exc:  # metric= and metric_cache= disagree: a usage error
+        raise ConfigError(str(exc)) from None
     print(f"metric cache {root}: {report.summary()}", flush=True)
     return cache, report
 
@@ -154,12 +209,20 @@ def drop_stale_results(out_dir: Path, key: dict) -> None:
     out_dir = Path(out_dir)
     marker = out_dir / RESULTS_KEY_FILE
     if marker.is_file() and json.loads(marker.read_text()) != key:
+        from navsim_io.pdm.evaluation import OutputLockedError, locks_held_by_others
+
+        busy = locks_held_by_others(out_dir)
+        if busy:
+            raise OutputLockedError(
+                f"{out_dir} holds results of other weights or another dataset, but another run is writing there "
+                f"(lock file {busy[0][0]} is held by {busy[0][1]}): its files are not removed. Wait for it to "
+                f"finish or use another out= directory")
         stale = [*out_dir.glob("pdm_score*"), *out_dir.glob("shard_*_of_*")]
         for path in stale:
             shutil.rmtree(path) if path.is_dir() else path.unlink()
         print(f"{out_dir}: removed {len(stale)} result files of other weights or another dataset", flush=True)
     out_dir.mkdir(parents=True, exist_ok=True)
-    marker.write_text(json.dumps(key, sort_keys=True) + "\n")
+    atomic_write_bytes(marker, (json.dumps(key, sort_keys=True) + "\n").encode())
 
 
 def run_command(body: Callable[[], int], on_interrupt: str = "rerun the same command to resume") -> int:

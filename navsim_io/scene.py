@@ -1,15 +1,16 @@
 """NAVSIM's scene layer: scene windows over logs, what an agent sees (`AgentInput`) and the full `Scene`.
 
 Names, fields, shapes and frames mirror `navsim/common/dataclasses.py` and `navsim/common/dataloader.py`
-(navsim_format.md §3) so that NAVSIM agents port unchanged. The loader indexes scene windows once at construction
+(docs/data_format.md) so that NAVSIM agents port unchanged. The loader indexes scene windows once at construction
 and keeps each log's frame list in memory; a scene is then a handful of dataclasses pointing into those frames, and
 sensor blobs are read only when a scene is requested and only for what the `SensorConfig` asks.
 """
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from navsim_io.geometry import absolute_to_relative_se2, yaw_from_quaternion
-from navsim_io.logs import CAMERA_CHANNELS, LIDAR_CHANNEL, read_log
+from navsim_io.logs import CAMERA_CHANNELS, LIDAR_CHANNEL, DuplicateTokenError, read_log, register_tokens
 from navsim_io.sensors import PCDFormatError, SensorFileError, read_jpeg, read_pcd
 
 NAVSIM_INTERVAL_LENGTH = 0.5  # seconds between 2 Hz keyframes
@@ -215,7 +216,7 @@ class Frame:
 
 
 def _global_ego_status(frame: dict) -> EgoStatus:
-    """Global rear-axle pose (x, y, yaw) and body-frame dynamics of a log frame (navsim_format.md §2.1)."""
+    """Global rear-axle pose (x, y, yaw) and body-frame dynamics of a log frame (docs/data_format.md)."""
     t = frame["ego2global_translation"]
     dynamics = frame["ego_dynamic_state"]
     return EgoStatus(
@@ -356,9 +357,76 @@ class Scene:
 
 # ----------------------------------------------------------------------------------------------------- filtering
 
+class SceneFilterError(ValueError):
+    """A SceneFilter field of the wrong type or out of range; `field` names it (the split reader adds file/line)."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
+def _shown(value) -> str:
+    text = repr(value)
+    return f"{type(value).__name__} {text[:60] + '...' if len(text) > 60 else text}"
+
+
+def _is_count(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+# field -> (kind, minimum of an int); kinds "int", "bool", "str_list" (list of str), "list"; "?" also accepts None
+_FILTER_FIELD_KINDS = {
+    "num_history_frames": ("int", 1),
+    "num_future_frames": ("int", 0),
+    "frame_interval": ("int?", 1),
+    "has_route": ("bool", None),
+    "max_scenes": ("int?", 1),
+    "log_names": ("str_list?", None),
+    "tokens": ("str_list?", None),
+    "include_synthetic_scenes": ("bool", None),
+    "all_mapping": ("list?", None),
+    "synthetic_scene_tokens": ("str_list?", None),
+    "reactive_synthetic_initial_tokens": ("str_list?", None),
+    "non_reactive_synthetic_initial_tokens": ("str_list?", None),
+}
+
+
+def _check_filter_field(name: str, value):
+    """The field value (numpy ints/bools as Python ones), or SceneFilterError naming the field."""
+    kind, minimum = _FILTER_FIELD_KINDS[name]
+    optional = kind.endswith("?")
+    kind = kind.rstrip("?")
+    if value is None and optional:
+        return None
+    where = f"SceneFilter.{name}"
+    if kind == "int":
+        if not _is_count(value):
+            raise SceneFilterError(name, f"{where} must be an int{' or null' if optional else ''}, "
+                                         f"got {_shown(value)}")
+        if value < minimum:
+            raise SceneFilterError(name, f"{where} must be >= {minimum}, got {value}")
+        return int(value)
+    if kind == "bool":
+        if not isinstance(value, (bool, np.bool_)):
+            raise SceneFilterError(name, f"{where} must be true or false, got {_shown(value)}")
+        return bool(value)
+    if not isinstance(value, (list, tuple)):
+        raise SceneFilterError(name, f"{where} must be a list{' of strings' if kind == 'str_list' else ''} or "
+                                     f"null, got {_shown(value)}")
+    if kind == "str_list":
+        bad = next((i for i, item in enumerate(value) if not isinstance(item, str)), None)
+        if bad is not None:
+            raise SceneFilterError(name, f"{where} must be a list of strings; entry {bad} is {_shown(value[bad])}")
+    return value
+
+
 @dataclass
 class SceneFilter:
-    """Which scene windows to form from the logs (NAVSIM's fields and defaults, navsim_format.md §3.1)."""
+    """Which scene windows to form from the logs (NAVSIM's fields and defaults, docs/data_format.md).
+
+    Every field is type-checked on construction (ints >= their minimum, true/false flags, lists of strings);
+    a bad one raises SceneFilterError naming it.
+    """
 
     num_history_frames: int = 4
     num_future_frames: int = 10
@@ -375,14 +443,10 @@ class SceneFilter:
     non_reactive_synthetic_initial_tokens: list[str] | None = None
 
     def __post_init__(self):
+        for name in _FILTER_FIELD_KINDS:
+            setattr(self, name, _check_filter_field(name, getattr(self, name)))
         if self.frame_interval is None:
             self.frame_interval = self.num_frames
-        if self.num_history_frames < 1:
-            raise ValueError(f"SceneFilter.num_history_frames must be >= 1, got {self.num_history_frames}")
-        if self.num_future_frames < 0:
-            raise ValueError(f"SceneFilter.num_future_frames must be >= 0, got {self.num_future_frames}")
-        if self.frame_interval < 1:
-            raise ValueError(f"SceneFilter.frame_interval must be >= 1, got {self.frame_interval}")
 
     @property
     def num_frames(self) -> int:
@@ -390,9 +454,10 @@ class SceneFilter:
 
 
 def filter_scenes(logs: dict[str, list[dict]], scene_filter: SceneFilter) -> dict[str, tuple[str, int]]:
-    """NAVSIM's windowing (navsim_format.md §3.2): current-frame token -> (log name, window start index).
+    """NAVSIM's windowing (docs/data_format.md): current-frame token -> (log name, window start index).
 
-    `logs` maps pickle stem -> frames, in the order the logs are visited.
+    `logs` maps pickle stem -> frames, in the order the logs are visited. A scene token found in two logs raises
+    DuplicateTokenError (NAVSIM would silently keep one of them).
     """
     n, h = scene_filter.num_frames, scene_filter.num_history_frames
     wanted_logs = None if scene_filter.log_names is None else set(scene_filter.log_names)
@@ -410,6 +475,10 @@ def filter_scenes(logs: dict[str, list[dict]], scene_filter: SceneFilter) -> dic
             token = current["token"]
             if wanted_tokens is not None and token not in wanted_tokens:
                 continue
+            if token in windows and windows[token][0] != log_name:
+                raise DuplicateTokenError(f"scene token {token} is the current frame of a window in log "
+                                          f"{windows[token][0]} and in log {log_name}; a frame token must be unique "
+                                          "across a split, remove the duplicate log file")
             windows[token] = (log_name, start)
             if scene_filter.max_scenes is not None and len(windows) >= scene_filter.max_scenes:
                 return windows
@@ -420,7 +489,8 @@ class SceneLoader:
     """Scenes and agent inputs of one split directory, keyed by current-frame token.
 
     Logs are visited in sorted file-name order (NAVSIM uses `Path.iterdir()` order, which is filesystem-dependent;
-    sorted makes `max_scenes` reproducible). Logs whose name the filter excludes are never opened.
+    sorted makes `max_scenes` reproducible). Logs whose name the filter excludes are never opened. A frame token
+    found in two of the logs read raises DuplicateTokenError naming both files (NAVSIM would merge them silently).
     """
 
     def __init__(self, data_path, sensor_blobs_path, scene_filter: SceneFilter,
@@ -438,10 +508,12 @@ class SceneLoader:
         wanted = None if scene_filter.log_names is None else set(scene_filter.log_names)
         self._logs: dict[str, list[dict]] = {}
         self._windows: dict[str, tuple[str, int]] = {}
+        token_files: dict[str, str] = {}  # every frame token read -> its log file: tokens are unique in a split
         for path in sorted(self.data_path.glob("*.pkl")):
             if wanted is not None and path.stem not in wanted:
                 continue
             self._logs[path.stem] = read_log(path)
+            register_tokens(token_files, self._logs[path.stem], path)
             remaining = None if scene_filter.max_scenes is None else scene_filter.max_scenes - len(self._windows)
             found = filter_scenes({path.stem: self._logs[path.stem]},
                                   _with_max_scenes(scene_filter, remaining))
@@ -487,4 +559,7 @@ def _with_max_scenes(scene_filter: SceneFilter, max_scenes: int | None) -> Scene
     """The same filter with a different scene budget (the loader filters one log at a time)."""
     if max_scenes == scene_filter.max_scenes:
         return scene_filter
-    return replace(scene_filter, max_scenes=max_scenes)
+    # not dataclasses.replace: that would re-validate every token list once per log; the budget is >= 1 here
+    narrowed = copy.copy(scene_filter)
+    narrowed.max_scenes = max_scenes
+    return narrowed

@@ -3,10 +3,13 @@
 The PCD reader follows nuPlan's parser (what NAVSIM calls): header FIELDS/SIZE/TYPE/COUNT/POINTS, DATA must be
 `binary`, every COUNT 1, exactly POINTS packed records, the six fields x y z intensity ring lidar_info cast to
 float32 and returned as rows (6, N). Real files may use other SIZE/TYPE per field, so the header is honoured rather
-than assumed. Writers use float32 for all six fields, which that reader accepts.
+than assumed. Every header count is checked before use (SIZE and COUNT positive integers, POINTS and WIDTH
+non-negative, HEIGHT positive, POINTS = WIDTH x HEIGHT, no repeated header line), so a corrupt header is a
+PCDFormatError naming the file and the header field, never a bare int() error. Writers use float32 for all six
+fields, which that reader accepts.
 
 Calibration: `sensor2lidar_*` are camera->ego extrinsics (NAVSIM applies no lidar->ego transform, see
-navsim_format.md §2.2 and §7.1), so projecting ego-frame points is p_cam = R^T (p - t) then K.
+docs/data_format.md, 'Cameras'), so projecting ego-frame points is p_cam = R^T (p - t) then K.
 """
 
 from __future__ import annotations
@@ -75,9 +78,41 @@ def _parse_pcd_header(path: Path, data: bytes) -> tuple[dict[str, list[str]], in
         if not line or line.startswith("#"):
             continue
         key, *values = line.split()
+        if key.upper() in header:
+            raise PCDFormatError(f"{path}: PCD header repeats {key.upper()} (corrupt header)")
         header[key.upper()] = values
         if key.upper() == "DATA":
             return header, offset
+
+
+def _header_ints(path: Path, header: dict[str, list[str]], key: str, minimum: int, count: int | None) -> list[int]:
+    """Header entry `key` as integers >= minimum (`count` of them, or any number >= 1 if None)."""
+    values = header[key]
+    if (count is not None and len(values) != count) or not values:
+        want = f"{count} value{'s' if count != 1 else ''}" if count is not None else "a value per field"
+        raise PCDFormatError(f"{path}: PCD header {key} must have {want}, got {' '.join(values) or 'none'}")
+    for value in values:
+        # ASCII digits only (the header is ASCII): no sign, no exponent, no fraction
+        if not value.isdigit() or int(value) < minimum:
+            kind = "a positive integer" if minimum > 0 else "a non-negative integer"
+            raise PCDFormatError(f"{path}: PCD header {key} must be {kind}"
+                                 f"{' per field' if count is None else ''}, got {' '.join(values)}")
+    return [int(v) for v in values]
+
+
+def _point_count(path: Path, header: dict[str, list[str]]) -> int:
+    """POINTS, checked against WIDTH x HEIGHT where those are given (the PCD spec: POINTS = WIDTH * HEIGHT)."""
+    points = _header_ints(path, header, "POINTS", 0, 1)[0] if "POINTS" in header else None
+    width = _header_ints(path, header, "WIDTH", 0, 1)[0] if "WIDTH" in header else None
+    height = _header_ints(path, header, "HEIGHT", 1, 1)[0] if "HEIGHT" in header else None
+    if width is not None and height is not None:
+        if points is not None and points != width * height:
+            raise PCDFormatError(f"{path}: PCD header POINTS {points} differs from WIDTH x HEIGHT = {width} x "
+                                 f"{height} = {width * height} (corrupt header)")
+        return width * height if points is None else points
+    if points is None:
+        raise PCDFormatError(f"{path}: PCD header lacks POINTS (and WIDTH/HEIGHT)")
+    return points
 
 
 def read_pcd(path) -> np.ndarray:
@@ -91,16 +126,19 @@ def read_pcd(path) -> np.ndarray:
     for key in ("FIELDS", "SIZE", "TYPE"):
         if key not in header:
             raise PCDFormatError(f"{path}: PCD header lacks {key}")
-    names, sizes, types = header["FIELDS"], header["SIZE"], header["TYPE"]
-    counts = header.get("COUNT", ["1"] * len(names))
+    names, types = header["FIELDS"], header["TYPE"]
+    if "COUNT" not in header:
+        header["COUNT"] = ["1"] * len(names)
+    sizes = _header_ints(path, header, "SIZE", 1, None)
+    counts = _header_ints(path, header, "COUNT", 1, None)
     if not (len(names) == len(sizes) == len(types) == len(counts)):
         raise PCDFormatError(f"{path}: PCD header FIELDS/SIZE/TYPE/COUNT lengths differ "
                              f"({len(names)}/{len(sizes)}/{len(types)}/{len(counts)})")
-    if any(c != "1" for c in counts):
-        raise PCDFormatError(f"{path}: PCD COUNT must be 1 for every field, got {' '.join(counts)}")
+    if any(c != 1 for c in counts):
+        raise PCDFormatError(f"{path}: PCD COUNT must be 1 for every field, got {' '.join(header['COUNT'])}")
     formats = []
     for name, size, typ in zip(names, sizes, types):
-        fmt = _PCD_TYPES.get((typ.upper(), int(size) if size.isdigit() else -1))
+        fmt = _PCD_TYPES.get((typ.upper(), size))
         if fmt is None:
             raise PCDFormatError(f"{path}: PCD field '{name}' has unsupported TYPE {typ} SIZE {size}")
         formats.append(fmt)
@@ -110,10 +148,7 @@ def read_pcd(path) -> np.ndarray:
     if len(set(names)) != len(names):
         raise PCDFormatError(f"{path}: PCD FIELDS has duplicate names {names}")
     dtype = np.dtype({"names": names, "formats": formats})
-    if "POINTS" in header:
-        num_points = int(header["POINTS"][0])
-    else:
-        num_points = int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
+    num_points = _point_count(path, header)
     needed = num_points * dtype.itemsize
     if len(data) - offset < needed:
         raise PCDFormatError(f"{path}: PCD point block truncated: POINTS {num_points} x {dtype.itemsize} bytes "

@@ -1,13 +1,15 @@
 """NAVSIM's split YAMLs, read and written without Hydra.
 
-A split is two files in NAVSIM's `train_test_split` config folder (navsim_format.md §1.5):
+A split is two files in NAVSIM's `train_test_split` config folder (docs/data_format.md, 'Split YAMLs'):
 
     <splits_dir>/<name>.yaml                 defaults: [scene_filter: <filter name>], data_split: <log folder>
     <splits_dir>/scene_filter/<name>.yaml    _target_: navsim.common.dataclasses.SceneFilter, _convert_: 'all', fields
 
 so NAVSIM's own folder (`navsim/planning/script/config/common/train_test_split`) can be passed as `splits_dir`, and
 what we write is instantiable by NAVSIM. Token and log-name lists are read as raw strings: a hex token made only of
-digits (or of digits and one 'e') must not turn into a number.
+digits (or of digits and one 'e') must not turn into a number. Files are parsed by `navsim_io.config.load_yaml`
+(plain YAML only, repeated keys refused, errors with file and line); every SceneFilter field is type-checked by
+`SceneFilter` itself and a bad one is reported with the filter file, the field and its line.
 """
 
 from __future__ import annotations
@@ -18,8 +20,9 @@ from pathlib import Path
 
 import yaml
 
-from navsim_io.scene import SceneFilter
+from navsim_io.config import load_yaml
 from navsim_io.fileio import atomic_write_bytes
+from navsim_io.scene import SceneFilter
 
 SCENE_FILTER_TARGET = "navsim.common.dataclasses.SceneFilter"
 _STRING_LISTS = {"log_names", "tokens", "synthetic_scene_tokens", "reactive_synthetic_initial_tokens",
@@ -29,7 +32,6 @@ _FILTER_FIELDS = {f.name for f in fields(SceneFilter)}
 _V2_FIELDS = ("include_synthetic_scenes", "all_mapping", "synthetic_scene_tokens",
               "reactive_synthetic_initial_tokens", "non_reactive_synthetic_initial_tokens")
 _INTERPOLATION = re.compile(r"^\$\{train_test_split\.(\w+)\}$")
-_Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 class _Quoted(str):
@@ -47,34 +49,32 @@ class SplitFormatError(ValueError):
     """A split YAML that is not NAVSIM's format; the message names the file and the key."""
 
 
-def _load_mapping(path: Path) -> dict:
-    """YAML mapping whose string-list fields keep their raw scalar text."""
+def _load_mapping(path: Path) -> tuple[dict, dict[str, int]]:
+    """YAML mapping whose string-list fields keep their raw scalar text, and the line of each top-level key."""
     if not path.is_file():
         raise FileNotFoundError(f"{path}: split file does not exist")
-    try:
-        node = yaml.compose(path.read_text(), Loader=_Loader)
-    except yaml.YAMLError as exc:
-        raise SplitFormatError(f"{path}: not valid YAML ({exc})") from None
-    if node is None or not isinstance(node, yaml.MappingNode):
+    data, lines = load_yaml(path, error=SplitFormatError, raw_string_lists=_STRING_LISTS, with_lines=True)
+    if not isinstance(data, dict):
         raise SplitFormatError(f"{path}: expected a YAML mapping at top level")
-    constructor = yaml.SafeLoader("")
-    out = {}
-    for key_node, value_node in node.value:
-        key = key_node.value
-        if key in _STRING_LISTS and isinstance(value_node, yaml.SequenceNode):
-            items = value_node.value
-            if not all(isinstance(n, yaml.ScalarNode) for n in items):
-                raise SplitFormatError(f"{path}: key '{key}' must be a list of strings")
-            out[key] = [n.value for n in items]
-        else:
-            out[key] = constructor.construct_object(value_node, deep=True)
-    return out
+    for key in _STRING_LISTS & data.keys():
+        value = data[key]
+        if isinstance(value, list):
+            bad = next((i for i, item in enumerate(value) if not isinstance(item, str)), None)
+            if bad is not None:
+                raise SplitFormatError(f"{path}: key '{key}' (line {lines.get(key, '?')}) must be a list of strings; "
+                                       f"entry {bad} is {type(value[bad]).__name__} {value[bad]!r}")
+    return data, lines
 
 
 def _filter_name(path: Path, split_yaml: dict) -> str:
-    for entry in split_yaml.get("defaults") or []:
+    defaults = split_yaml.get("defaults") or []
+    for entry in defaults if isinstance(defaults, list) else []:
         if isinstance(entry, dict) and "scene_filter" in entry:
-            return str(entry["scene_filter"])
+            name = entry["scene_filter"]
+            if not isinstance(name, str) or not name:
+                raise SplitFormatError(f"{path}: key 'defaults' entry 'scene_filter' must be a file name (str), "
+                                       f"got {type(name).__name__} {name!r}")
+            return name
     raise SplitFormatError(f"{path}: key 'defaults' must contain '- scene_filter: <name>'")
 
 
@@ -86,11 +86,11 @@ def read_split(splits_dir, name: str) -> tuple[str, SceneFilter]:
         known = sorted(p.stem for p in splits_dir.glob("*.yaml"))
         raise FileNotFoundError(f"{split_path}: split file does not exist (splits in {splits_dir}: "
                                 f"{', '.join(known) or 'none'})")
-    split_yaml = _load_mapping(split_path)
+    split_yaml, _ = _load_mapping(split_path)
     if "data_split" not in split_yaml or not isinstance(split_yaml["data_split"], str):
         raise SplitFormatError(f"{split_path}: key 'data_split' (a string) is missing")
     filter_path = splits_dir / "scene_filter" / f"{_filter_name(split_path, split_yaml)}.yaml"
-    raw = _load_mapping(filter_path)
+    raw, lines = _load_mapping(filter_path)
     target = raw.pop("_target_", None)
     raw.pop("_convert_", None)
     if target is None or not str(target).endswith("SceneFilter"):
@@ -98,7 +98,8 @@ def read_split(splits_dir, name: str) -> tuple[str, SceneFilter]:
     kwargs = {}
     for key, value in raw.items():
         if key not in _FILTER_FIELDS:
-            raise SplitFormatError(f"{filter_path}: unknown SceneFilter field '{key}'")
+            raise SplitFormatError(f"{filter_path}: unknown SceneFilter field '{key}' (line {lines.get(key, '?')}; "
+                                   f"known: {', '.join(sorted(_FILTER_FIELDS))})")
         match = _INTERPOLATION.match(value) if isinstance(value, str) else None
         if match:  # NAVSIM v2 filters point at lists stored in the split file
             if match.group(1) not in split_yaml:
@@ -111,7 +112,9 @@ def read_split(splits_dir, name: str) -> tuple[str, SceneFilter]:
     try:
         scene_filter = SceneFilter(**kwargs)
     except (TypeError, ValueError) as exc:
-        raise SplitFormatError(f"{filter_path}: invalid SceneFilter ({exc})") from None
+        field = getattr(exc, "field", None)
+        where = f" at line {lines[field]}, field '{field}'" if field in lines else ""
+        raise SplitFormatError(f"{filter_path}: invalid SceneFilter ({exc}){where}") from None
     return split_yaml["data_split"], scene_filter
 
 

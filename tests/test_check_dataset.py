@@ -151,3 +151,59 @@ def test_with_a_real_nuplan_maps_root(tmp_path):
     write_dataset(tmp_path, split="test", num_logs=1, num_frames=14, roadblock_ids=("100", "999"))
     code, rows = _run(tmp_path, "data_split=test", "sensors=none")
     assert code == 1 and "not in map 'us-nv-las-vegas-strip': ['999']" in rows[0]["problems"]
+
+
+def test_lidar_with_non_finite_points_is_corrupt_beyond_the_threshold(dataset):
+    import numpy as np
+
+    from navsim_io.sensors import read_pcd, write_pcd
+
+    root, logs = dataset
+    frames = next(iter(logs.values()))
+    cloud = root / "sensor_blobs" / "test" / frames[3]["lidar_path"]
+    points = read_pcd(cloud)  # 20 points
+    points[0, :10] = np.nan  # half the points have NaN x
+    write_pcd(cloud, points)
+    code, rows = _run(root, "data_split=test", "sensors=lidar_pc")
+    bad = next(r for r in rows if r["token"] == frames[3]["token"])
+    assert code == 1 and bad["status"] == "corrupt_sensor" and bad["corrupt_files"] == "1"
+    assert (f"frame 3 lidar_pc: corrupt {cloud}: 10 of 20 points (50.0%) have non-finite values, more than "
+            "max_nonfinite_lidar=0.001") in bad["problems"]
+    points[0, :10] = points[1, :10]
+    points[2, 4] = np.inf  # 1 of 20 = 5 %: above the default, below an explicit 0.1
+    write_pcd(cloud, points)
+    code, rows = _run(root, "data_split=test", "sensors=lidar_pc")
+    assert code == 1 and "1 of 20 points (5.0%)" in next(r for r in rows if r["status"] != "ok")["problems"]
+    code, rows = _run(root, "data_split=test", "sensors=lidar_pc", "max_nonfinite_lidar=0.1")
+    assert code == 0 and {r["status"] for r in rows} == {"ok"}
+
+
+def test_non_finite_log_values_and_shared_tokens_are_bad_logs(dataset):
+    root, logs = dataset
+    names = list(logs)
+    log_dir = root / "navsim_logs" / "test"
+    frames = logs[names[1]]
+    frames[6]["ego_dynamic_state"] = [float("inf"), 0.0, 0.0, 0.0]
+    with open(log_dir / f"{names[1]}.pkl", "wb") as f:
+        pickle.dump(frames, f)
+    duplicate = log_dir / "2099.12.31.00.00.00_veh-99_00000_00001.pkl"  # sorted last: a copy of log 0
+    duplicate.write_bytes((log_dir / f"{names[0]}.pkl").read_bytes())
+    code, rows = _run(root, "data_split=test", "sensors=none")
+    assert code == 1
+    bad = {r["log_name"]: r["problems"] for r in rows if r["status"] == "bad_log"}
+    assert set(bad) == {names[1], duplicate.stem}
+    assert (f"frame 6 token {frames[6]['token']}: field 'ego_dynamic_state' contains non-finite values"
+            in bad[names[1]])
+    assert (f"{duplicate}: frame 0 token {logs[names[0]][0]['token']}: field 'token' is also a frame token of "
+            f"{log_dir / (names[0] + '.pkl')}") in bad[duplicate.stem]
+    assert [r["status"] for r in rows if r["status"] != "bad_log"] == ["ok", "ok"]  # log 0's windows, once
+
+
+def test_option_values_are_validated(dataset, capsys):
+    root, _ = dataset
+    for args, message in ((["max_tokens=-1"], "option 'max_tokens' must be an integer >= 0, got int -1"),
+                          (["max_tokens=some"], "option 'max_tokens' must be an integer >= 0, got str 'some'"),
+                          (["max_nonfinite_lidar=2"], "option 'max_nonfinite_lidar' must be a finite number in [0, 1]"),
+                          (["parse=maybe"], "option 'parse' must be true or false, got str 'maybe'")):
+        assert check_dataset.main([f"data_root={root}", f"report={root / 'r.csv'}", "data_split=test", *args]) == 2
+        assert message in capsys.readouterr().err

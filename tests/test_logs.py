@@ -13,9 +13,11 @@ from navsim_io.geometry import wrap_angle, yaw_from_quaternion
 from navsim_io.logs import (
     CAMERA_CHANNELS,
     FRAME_KEYS,
+    DuplicateTokenError,
     LogFormatError,
     make_frame,
     read_log,
+    register_tokens,
     validate_frame,
     write_log,
 )
@@ -117,6 +119,19 @@ def test_missing_key_names_log_frame_token_field(tmp_path, frames):
     (lambda f: f.__setitem__("ego2global_rotation", np.array([1.0, 1.0, 0.0, 0.0])), "ego2global_rotation",
      "is not a unit quaternion"),
     (lambda f: f.__setitem__("can_bus", np.full(18, np.nan)), "can_bus", "non-finite"),
+    # every numeric field must be finite, whether stored as a list (real data) or as an ndarray
+    (lambda f: f.__setitem__("ego_dynamic_state", [float("inf"), 0.0, 0.0, 0.0]), "ego_dynamic_state",
+     "contains non-finite values ([inf, 0.0, 0.0, 0.0])"),
+    (lambda f: f.__setitem__("ego_dynamic_state", np.array([1.0, np.nan, 0.0, 0.0])), "ego_dynamic_state",
+     "contains non-finite values"),
+    (lambda f: f.__setitem__("lidar2ego_rotation", [1.0, 0.0, float("nan"), 0.0]), "lidar2ego_rotation",
+     "contains non-finite values"),
+    (lambda f: f.__setitem__("ego2global_rotation", [float("nan"), 0.0, 0.0, 1.0]), "ego2global_rotation",
+     "contains non-finite values"),
+    (lambda f: f["ego2global"].__setitem__((1, 3), np.inf), "ego2global", "1 of 16, first at index (1, 3) = inf"),
+    (lambda f: f["anns"]["gt_boxes"].__setitem__((2, 4), np.nan), "anns.gt_boxes", "first at index (2, 4) = nan"),
+    (lambda f: f["anns"]["gt_velocity_3d"].__setitem__((0, 0), -np.inf), "anns.gt_velocity_3d", "non-finite"),
+    (lambda f: f["cams"]["CAM_L1"]["distortion"].__setitem__(0, np.nan), "cams.CAM_L1.distortion", "non-finite"),
 ])
 def test_bad_field_is_named(tmp_path, frames, mutate, field, problem):
     mutate(frames[4])
@@ -149,6 +164,31 @@ def test_not_a_list_and_duplicate_tokens_and_foreign_objects(tmp_path, frames):
     _dump_raw(tmp_path / "c.pkl", frames)
     with pytest.raises(LogFormatError, match=r"c\.pkl: .*refusing to load global datetime\.date"):
         read_log(tmp_path / "c.pkl")
+
+
+@pytest.mark.parametrize("offset", [-1, 0, -500_000])
+def test_timestamps_must_increase_strictly(tmp_path, frames, offset):
+    frames[3]["timestamp"] = frames[2]["timestamp"] + offset
+    path = tmp_path / f"{LOG}.pkl"
+    _dump_raw(path, frames)
+    expected = (f"{path}: log {LOG}, frame 3 token {frames[3]['token']}: field 'timestamp' {frames[3]['timestamp']} "
+                f"is not after frame 2's {frames[2]['timestamp']}")
+    with pytest.raises(LogFormatError, match=re.escape(expected)):
+        read_log(path)
+
+
+def test_register_tokens_names_both_files_and_counts(frames):
+    seen: dict[str, str] = {}
+    register_tokens(seen, frames, "/d/a.pkl")
+    assert seen == {f["token"]: "/d/a.pkl" for f in frames}
+    register_tokens(seen, [{"token": "fresh"}], "/d/b.pkl")  # new tokens: fine
+    again = [{"token": "x0"}, {"token": frames[4]["token"]}, {"token": frames[1]["token"]}]
+    with pytest.raises(DuplicateTokenError, match=re.escape(
+            f"/d/c.pkl: frame 1 token {frames[4]['token']}: field 'token' is also a frame token of /d/a.pkl "
+            "(2 of this log's 3 tokens are in earlier logs)")):
+        register_tokens(seen, again, "/d/c.pkl")
+    assert "x0" not in seen  # a refused log records nothing
+    assert issubclass(DuplicateTokenError, LogFormatError)
 
 
 def test_reader_accepts_real_data_variants(tmp_path, frames):

@@ -114,6 +114,35 @@ def test_eval_scores_a_checkpoint_without_agent_config(tmp_path, capsys):
     assert "holds agent 'ego_mlp', not agent=transfuser" in capsys.readouterr().err
 
 
+def test_checkpoint_alone_scores_the_checkpoints_agent_and_a_weights_only_file_asks_for_its_config(tmp_path,
+                                                                                                   capsys):
+    write_straight_dataset(tmp_path / "data")
+    torch.manual_seed(0)
+    agent = EgoStatusMLPAgent({"hidden_layer_dim": 16})
+    ckpt = _checkpoint(tmp_path / "best.pt", agent)
+    common = [f"data_root={tmp_path / 'data'}", f"exp_root={tmp_path / 'exp'}", "progress=false"]
+    cli = _eval_cli()
+    # no agent= given: the checkpoint's agent is scored (the default agent does not get in the way)
+    assert cli.main([f"checkpoint={ckpt}", f"out={tmp_path / 'run'}", *common]) == 0
+    assert "agent=ego_mlp (from" in capsys.readouterr().out
+    stamp = json.loads((tmp_path / "run" / "pdm_score.json").read_text())
+    assert stamp["identity"]["agent"] == "ego_mlp" and stamp["config"]["agent"] == "ego_mlp"
+    assert stamp["counts"]["valid"] == 4
+    # an explicit agent= that contradicts the checkpoint stays an error, naming both
+    assert cli.main(["agent=constant_velocity", f"checkpoint={ckpt}", *common]) == 2
+    assert "holds agent 'ego_mlp', not agent=constant_velocity" in capsys.readouterr().err
+    # a NAVSIM Lightning .ckpt holds only weights: the error says agent_config= is needed
+    lightning = tmp_path / "navsim.ckpt"
+    torch.save({"state_dict": {f"agent.{k}": v for k, v in agent.state_dict().items()}}, lightning)
+    assert cli.main(["agent=ego_mlp", f"checkpoint={lightning}", *common]) == 2
+    err = capsys.readouterr().err
+    assert str(lightning) in err and "agent_config=configs/<agent>.yaml" in err and "Lightning" in err
+    config = tmp_path / "ego.yaml"
+    config.write_text(json.dumps({"agent": "ego_mlp", "hidden_layer_dim": 16}))
+    assert cli.main([f"agent_config={config}", f"checkpoint={lightning}", f"out={tmp_path / 'l'}", *common]) == 0
+    assert json.loads((tmp_path / "l" / "pdm_score.json").read_text())["identity"]["agent"] == "ego_mlp"
+
+
 def test_make_agent_from_checkpoint_or_from_a_training_config(tmp_path):
     cli = _eval_cli()
     torch.manual_seed(0)

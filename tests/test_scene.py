@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from io_fixtures import camera_rig, write_dataset
 
-from navsim_io.logs import link_frames, make_frame, write_log
+from navsim_io.logs import DuplicateTokenError, link_frames, make_frame, write_log
 from navsim_io.scene import (
     Annotations,
     SceneFilter,
+    SceneFilterError,
     SceneLoader,
     SensorConfig,
     Trajectory,
@@ -240,3 +241,55 @@ def test_map_api_with_a_real_maps_root_and_pickling(tmp_path):
     clone = pickle.loads(pickle.dumps(scene))
     assert "map_api" not in clone.__dict__ and clone.frames[3].token == scene.frames[3].token
     assert clone.map_api.get_map_object("510", SemanticMapLayer.ROADBLOCK_CONNECTOR).id == "510"
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"num_history_frames": "four"}, "SceneFilter.num_history_frames must be an int, got str 'four'"),
+    ({"num_history_frames": True}, "SceneFilter.num_history_frames must be an int, got bool True"),
+    ({"num_future_frames": 2.5}, "SceneFilter.num_future_frames must be an int, got float 2.5"),
+    ({"num_future_frames": -1}, "SceneFilter.num_future_frames must be >= 0, got -1"),
+    ({"frame_interval": "1"}, "SceneFilter.frame_interval must be an int or null, got str '1'"),
+    ({"has_route": 1}, "SceneFilter.has_route must be true or false, got int 1"),
+    ({"max_scenes": 0}, "SceneFilter.max_scenes must be >= 1, got 0"),
+    ({"log_names": "log_a"}, "SceneFilter.log_names must be a list of strings or null, got str 'log_a'"),
+    ({"tokens": ["a", None]}, "SceneFilter.tokens must be a list of strings; entry 1 is NoneType None"),
+    ({"include_synthetic_scenes": "no"}, "SceneFilter.include_synthetic_scenes must be true or false"),
+    ({"all_mapping": {"a": "b"}}, "SceneFilter.all_mapping must be a list or null, got dict"),
+])
+def test_scene_filter_types_are_checked_and_the_field_named(kwargs, message):
+    with pytest.raises(SceneFilterError, match=re.escape(message)) as info:
+        SceneFilter(**kwargs)
+    assert info.value.field == next(iter(kwargs))
+    assert isinstance(info.value, ValueError)
+
+
+def test_scene_filter_accepts_numpy_scalars_and_tuples():
+    scene_filter = SceneFilter(num_history_frames=np.int64(2), has_route=np.bool_(False), tokens=("a", "b"))
+    assert type(scene_filter.num_history_frames) is int and scene_filter.has_route is False
+    assert scene_filter.frame_interval == 12 and scene_filter.tokens == ("a", "b")
+
+
+def test_a_token_in_two_logs_is_refused_naming_both_files(tmp_path):
+    logs = write_dataset(tmp_path, num_logs=1, num_frames=14)
+    folder = tmp_path / "navsim_logs" / "mini"
+    original = folder / f"{next(iter(logs))}.pkl"
+    copy = folder / "2099.01.01.00.00.00_veh-99_00000_00001.pkl"  # sorted after the original
+    copy.write_bytes(original.read_bytes())
+    token = next(iter(logs.values()))[0]["token"]
+    with pytest.raises(DuplicateTokenError, match=re.escape(
+            f"{copy}: frame 0 token {token}: field 'token' is also a frame token of {original} "
+            "(14 of this log's 14 tokens are in earlier logs)")):
+        SceneLoader(folder, tmp_path, SceneFilter())
+    # a filter that names only one of the two logs reads only that one: no clash
+    assert len(SceneLoader(folder, tmp_path, SceneFilter(log_names=[copy.stem]))) == 1
+    frames = next(iter(logs.values()))
+    with pytest.raises(DuplicateTokenError, match=f"scene token {frames[3]['token']} is the current frame of a "
+                                                  "window in log a and in log b"):
+        filter_scenes({"a": frames, "b": frames}, SceneFilter())
+
+
+def test_max_scenes_budget_across_logs_keeps_the_filter(tmp_path):
+    write_dataset(tmp_path, num_logs=3, num_frames=20)
+    scene_filter = SceneFilter(frame_interval=1, max_scenes=9, tokens=None)
+    loader = SceneLoader(tmp_path / "navsim_logs" / "mini", tmp_path, scene_filter)
+    assert len(loader) == 9 and loader.scene_filter is scene_filter and scene_filter.max_scenes == 9

@@ -144,3 +144,34 @@ def test_project_points_left_camera_and_calibration_dict_round_trip():
     again = CameraCalibration.from_cam_dict(entry)
     for name in ("intrinsics", "sensor2lidar_rotation", "sensor2lidar_translation", "distortion"):
         np.testing.assert_array_equal(getattr(again, name), getattr(calib, name))
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ("POINTS 10", "POINTS -7", "PCD header POINTS must be a non-negative integer, got -7"),
+    ("POINTS 10", "POINTS lots", "PCD header POINTS must be a non-negative integer, got lots"),
+    ("POINTS 10", "POINTS", "PCD header POINTS must have 1 value, got none"),
+    ("WIDTH 10", "WIDTH 5", "PCD header POINTS 10 differs from WIDTH x HEIGHT = 5 x 1 = 5"),
+    ("HEIGHT 1", "HEIGHT 0", "PCD header HEIGHT must be a positive integer, got 0"),
+    ("SIZE 4 4 4 4 4 4", "SIZE 4 4 -4 4 4 4", "PCD header SIZE must be a positive integer per field, got 4 4 -4"),
+    ("COUNT 1 1 1 1 1 1", "COUNT 1 1 1 1 1 x", "PCD header COUNT must be a positive integer per field"),
+    ("VIEWPOINT", "WIDTH 10\nVIEWPOINT", "PCD header repeats WIDTH"),
+])
+def test_pcd_header_counts_are_validated(tmp_path, old, new, message):
+    path = tmp_path / "bad.pcd"
+    good = _header(PCD_FIELDS, [4] * 6, ["F"] * 6, [1] * 6, 10) + _points(10).T.tobytes()
+    assert old.encode() in good
+    path.write_bytes(good.replace(old.encode(), new.encode(), 1))
+    with pytest.raises(PCDFormatError, match=re.escape(f"{path}: {message}")):
+        read_pcd(path)
+
+
+def test_pcd_point_count_from_width_height_or_points_alone(tmp_path):
+    points = _points(12)
+    body = points.T.tobytes()
+    full = _header(PCD_FIELDS, [4] * 6, ["F"] * 6, [1] * 6, 12)
+    for drop in (b"POINTS 12\n", b"WIDTH 12\nHEIGHT 1\n"):
+        (tmp_path / "p.pcd").write_bytes(full.replace(drop, b"") + body)
+        np.testing.assert_array_equal(read_pcd(tmp_path / "p.pcd"), points)
+    organised = full.replace(b"WIDTH 12\nHEIGHT 1", b"WIDTH 4\nHEIGHT 3")  # an organised cloud: 4 x 3 = 12
+    (tmp_path / "o.pcd").write_bytes(organised + body)
+    np.testing.assert_array_equal(read_pcd(tmp_path / "o.pcd"), points)

@@ -132,3 +132,39 @@ def test_dataset_paths_precedence(tmp_path):
     assert DatasetPaths.resolve("x", env={"DEMO_E2E_DATA": str(tmp_path)}).maps_root == tmp_path / "maps"
     assert resolve_maps_root(None, env={"NUPLAN_MAPS_ROOT": "/m"}) == Path("/m")
     assert resolve_maps_root(tmp_path, env={"NUPLAN_MAPS_ROOT": "/m"}) == tmp_path
+
+
+def test_yaml_tags_are_refused_with_file_and_line_and_never_run(tmp_path):
+    marker = tmp_path / "pwned"
+    _write(tmp_path, "g", NAVMINI_SPLIT.replace("navmini", "g").replace(
+        "data_split: mini", f"data_split: !!python/object/apply:os.mkdir ['{marker}']"), NAVMINI_FILTER)
+    with pytest.raises(SplitFormatError, match=re.escape(
+            f"{tmp_path / 'g.yaml'}: YAML tag '!!python/object/apply:os.mkdir' at line 4 is not allowed")):
+        read_split(tmp_path, "g")
+    _write(tmp_path, "h", NAVMINI_SPLIT.replace("navmini", "h"),
+           NAVMINI_FILTER.replace(' - "09b2b571bb63520c"', " - !!python/name:os.system 09b2b571bb63520c"))
+    with pytest.raises(SplitFormatError, match=r"scene_filter/h\.yaml: YAML tag '!!python/name:os\.system' at line 16"):
+        read_split(tmp_path, "h")
+    assert not marker.exists()
+
+
+def test_scene_filter_field_types_name_file_field_and_line(tmp_path):
+    _write(tmp_path, "i", NAVMINI_SPLIT.replace("navmini", "i"),
+           NAVMINI_FILTER.replace("num_history_frames: 4", "num_history_frames: four"))
+    with pytest.raises(SplitFormatError, match=re.escape(
+            f"{tmp_path / 'scene_filter' / 'i.yaml'}: invalid SceneFilter (SceneFilter.num_history_frames must be "
+            "an int, got str 'four') at line 4, field 'num_history_frames'")):
+        read_split(tmp_path, "i")
+    _write(tmp_path, "j", NAVMINI_SPLIT.replace("navmini", "j"), NAVMINI_FILTER.replace("has_route: true",
+                                                                                         "has_route: 2"))
+    with pytest.raises(SplitFormatError, match=r"j\.yaml: invalid SceneFilter \(SceneFilter\.has_route must be true "
+                                               r"or false, got int 2\) at line 7, field 'has_route'"):
+        read_split(tmp_path, "j")
+    _write(tmp_path, "k", NAVMINI_SPLIT.replace("navmini", "k"), NAVMINI_FILTER.replace(
+        ' - "09b2b571bb63520c"', " - {token: 09b2b571bb63520c}"))
+    with pytest.raises(SplitFormatError, match=r"k\.yaml: key 'tokens' \(line 14\) must be a list of strings; "
+                                               r"entry 1 is dict"):
+        read_split(tmp_path, "k")
+    _write(tmp_path, "l", NAVMINI_SPLIT.replace("navmini", "l"), NAVMINI_FILTER + "has_route: false\n")
+    with pytest.raises(SplitFormatError, match=r"l\.yaml: key 'has_route' at line 19 is repeated \(first at line 7\)"):
+        read_split(tmp_path, "l")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import socket
+from pathlib import Path
 
 import pytest
 import torch
@@ -16,6 +16,7 @@ from e2e.experiment import Experiment, run_metadata
 from e2e.agents import register_agent
 from e2e.training import (
     TRAIN_DEFAULTS,
+    CheckpointError,
     agent_from_checkpoint,
     amp_dtype,
     fit,
@@ -26,6 +27,8 @@ from e2e.training import (
     train_config,
 )
 from navsim_io.config import ConfigError, load_config
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 class TinyAgent(nn.Module):
@@ -161,11 +164,13 @@ def test_checkpoint_round_trip_weights_only_and_metadata(tmp_path):
     x = {"status_feature": torch.randn(3, 8)}
     assert torch.equal(agent(x)["trajectory"], clone(x)["trajectory"])
 
-    # weights_only refuses arbitrary pickled objects (no code from a checkpoint runs)
+    # weights_only refuses arbitrary pickled objects (no code from a checkpoint runs), and says so without torch's
+    # advice to retry with weights_only=False (tests/test_checkpoint_faults.py has the full table)
     evil = tmp_path / "evil.pt"
     torch.save({"format": "demo-e2e-checkpoint", "format_version": 1, "payload": TinyAgent()}, evil)
-    with pytest.raises(pickle.UnpicklingError):
+    with pytest.raises(CheckpointError, match="refused for safety") as refused:
         load_checkpoint(evil)
+    assert "weights_only" not in str(refused.value) and str(evil) in str(refused.value)
     save_checkpoint(tmp_path / "plain.pt", {"format": "other"})
     with pytest.raises(ValueError, match="not a demo-e2e-checkpoint"):
         load_checkpoint(tmp_path / "plain.pt")
@@ -230,6 +235,58 @@ def test_experiment_prepare_writes_config_and_metadata(tmp_path, monkeypatch):
     assert set(run_metadata()) >= {"git_commit", "packages", "metric_version"}
     with pytest.raises(ValueError, match="plain directory name"):
         Experiment.named("../up")
+
+
+BAD_NAMES = {
+    # name: message fragment (the key is always named)
+    "../../escaped": "contains a path separator",
+    "..": "is '.' or '..'",
+    ".": "is '.' or '..'",
+    "": "is empty",
+    "  ": "is empty",
+    "a/b": "contains a path separator",
+    "/tmp/abs": "contains a path separator",
+    "a\\b": "contains a path separator",
+    "~root": "starts with '~'",
+    "tab\there": "control characters",
+    None: "(a string)",
+    True: "(a string)",
+    3.5: "(a string)",
+    ("a",): "(a string)",
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_NAMES), ids=repr)
+def test_experiment_name_must_stay_inside_exp_root(tmp_path, name):
+    with pytest.raises(ConfigError, match="name") as info:
+        Experiment.named(name, tmp_path / "exp")
+    assert BAD_NAMES[name] in str(info.value)
+    assert not (tmp_path / "exp").exists()
+
+
+def test_experiment_name_through_a_symlink_out_of_exp_root_is_refused(tmp_path):
+    root = tmp_path / "exp"
+    (tmp_path / "elsewhere").mkdir()
+    root.mkdir()
+    (root / "link").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(ConfigError, match=r"name='link' .*resolves to .*elsewhere, outside"):
+        Experiment.named("link", root)
+    assert Experiment.named("run_1", root).dir == root / "run_1"
+    assert Experiment.named(2024, root).dir == root / "2024"  # name=2024 on the command line parses as an int
+
+
+def test_train_e2e_refuses_an_escaping_name_before_writing_anything(tmp_path, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_e2e_names", REPO / "tools" / "train_e2e.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    root = tmp_path / "a" / "b" / "exp"
+    assert tool.main(["name=../../escaped", f"exp_root={root}"]) == 2
+    err = capsys.readouterr().err
+    assert "name='../../escaped' must be a single plain directory name under exp_root" in err
+    assert "Traceback" not in err
+    assert list(tmp_path.rglob("*")) == []  # not even exp_root was created
 
 
 def _ddp_worker(rank: int, world: int, port: int, root: str) -> None:

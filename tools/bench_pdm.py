@@ -47,6 +47,11 @@ DEFAULTS = {
 }
 
 
+# The official NAVSIM devkit on the synthetic navtest, one thread (ms per scene; measured next to ours by a user with
+# navsim v1.1 / v2.2 and nuplan-devkit 1.2), and our targets: at least 10x faster.
+OFFICIAL_MS = {"v1.1": {"score": (30.0, 42.0), "pdm_closed": (85.0, 85.0), "metric_cache": (390.0, 390.0)},
+               "v2": {"score": (81.0, 102.0), "pdm_closed": (85.0, 85.0), "metric_cache": (390.0, 390.0)}}
+TARGET_MS = {"v1.1": {"score": 2.5, "pdm_closed": 8.5}, "v2": {"score": 6.0, "pdm_closed": 8.5}}
 CLOCKS = {"process": time.process_time, "wall": time.perf_counter}
 clock = time.process_time
 
@@ -156,6 +161,16 @@ def bench_build(cfg: dict, metric: str) -> dict:
             "first_failure": next(iter(report.failed.values()), None)}
 
 
+def _versus(metric: str, what: str, ours_ms: float) -> str:
+    """'official 30-42 ms (13-18x), target <= 2.5 ms: met' for one figure."""
+    low, high = OFFICIAL_MS[metric][what]
+    official = f"{low:.0f} ms" if low == high else f"{low:.0f}-{high:.0f} ms"
+    speedup = f"{low / ours_ms:.1f}x" if low == high else f"{low / ours_ms:.1f}-{high / ours_ms:.1f}x"
+    target = TARGET_MS[metric][what]
+    return (f"official {official} ({speedup} faster), target <= {target} ms: "
+            + ("met" if ours_ms <= target else "NOT met"))
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         cfg = parse_tool_args(argv, DEFAULTS, __doc__)
@@ -178,10 +193,11 @@ def bench_metric(cfg: dict, metric: str) -> None:
     print(f"metric={metric} repeats={repeats} clock={cfg['clock']} (medians; one process = one core)")
     s = bench_scoring(scenario_dir, metric, repeats)
     print(f"[1] scoring one trajectory from a built cache, {s['scenes']} scenes: {s['load_and_score_ms']:.2f} ms/scene "
-          f"(load {s['load_ms']:.2f} + score {s['score_ms']:.2f}) = {s['scenes_per_s_per_core']:.0f} scenes/s/core")
+          f"(load {s['load_ms']:.2f} + score {s['score_ms']:.2f}) = {s['scenes_per_s_per_core']:.0f} scenes/s/core; "
+          + _versus(metric, "score", s["load_and_score_ms"]))
     if "pdm_closed_ms" in s:
         print(f"    PDM-Closed planning ({s['pdm_closed_scenes']} scenes without reference): "
-              f"{s['pdm_closed_ms']:.2f} ms/scene")
+              f"{s['pdm_closed_ms']:.2f} ms/scene; " + _versus(metric, "pdm_closed", s["pdm_closed_ms"]))
     else:
         print(f"    PDM-Closed planning: {s['pdm_closed']}")
     p = bench_proposals(scenario_dir, metric, repeats, int(cfg["proposals"]), int(cfg["seed"]))
@@ -191,7 +207,9 @@ def bench_metric(cfg: dict, metric: str) -> None:
             b = bench_build(cfg, metric)
             print(f"[3] metric-cache build on {b['data_root']}: {b['built']} scenes in {b['seconds']:.2f} s = "
                   f"{b['scenes_per_s']:.1f} scenes/s/core ({b['failed']} failed"
-                  + (f"; first: {b['first_failure']})" if b["failed"] else ")"))
+                  + (f"; first: {b['first_failure']})" if b["failed"] else ")")
+                  + (f"; {1e3 / b['scenes_per_s']:.0f} ms/scene vs official "
+                     f"{OFFICIAL_MS[metric]['metric_cache'][0]:.0f} ms" if b["scenes_per_s"] else ""))
         except Exception as exc:
             print(f"[3] metric-cache build: not measured ({type(exc).__name__}: {exc})")
 

@@ -6,9 +6,16 @@ r"""Check a NAVSIM-format split before a long job does: logs, sensor files, maps
     python tools/check_dataset.py data_split=mini parse=false   # every scene window of a log folder, existence only
 
 For every scene token of the split it checks that each required sensor file exists and parses (JPEG decodes, PCD
-header and point block are valid), that the scene's map resolves and that its route roadblock ids exist in that map.
-It also reports logs listed by the split that are missing or unreadable, and split tokens found in no log. It prints
-a summary, writes one CSV row per token (and per bad log) and exits 1 when anything is wrong.
+header and point block are valid, at most `max_nonfinite_lidar` of a cloud's points have a NaN/inf value), that the
+scene's map resolves and that its route roadblock ids exist in that map. It also reports logs listed by the split
+that are missing or unreadable (the log reader's checks: schema, finite numbers, increasing timestamps), a log whose
+frame tokens already appear in another log of the folder, and split tokens found in no log. It prints a summary,
+writes one CSV row per token (and per bad log) and exits 1 when anything is wrong.
+
+LiDAR threshold: NAVSIM's merged point clouds contain no non-finite values at all, so a cloud with any is suspect;
+the default allowance of 0.1% of the points (`max_nonfinite_lidar=0.001`) only tolerates a stray point from another
+converter, while a cloud with more (a broken writer, a bit-flipped point block: typically a large share of NaN) is
+reported as a corrupt sensor file. `max_nonfinite_lidar=0` refuses any.
 """
 
 from __future__ import annotations
@@ -18,8 +25,10 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
+
 from navsim_io.config import parse_tool_args
-from navsim_io.logs import CAMERA_CHANNELS, LogFormatError, read_log
+from navsim_io.logs import CAMERA_CHANNELS, LogFormatError, read_log, register_tokens
 from navsim_io.paths import DatasetPaths
 from navsim_io.scene import SceneFilter, SensorConfig, filter_scenes
 from navsim_io.sensors import read_jpeg, read_pcd
@@ -36,16 +45,18 @@ DEFAULTS = {
     "frames": "current",  # which frames of each window need them: current | history | all
     "parse": True,  # also decode every file (false: existence only, much faster)
     "max_tokens": 0,  # check only the first N tokens (0 = all)
+    "max_nonfinite_lidar": 0.001,  # a point cloud with a larger fraction of points with NaN/inf is corrupt
     "report": None,  # CSV path; default <exp_root>/check_dataset/<split>.csv
     "shard": [0, 1],  # --shard i/n: check every n-th token starting at i
 }
 SENSOR_NAMES = [c.lower() for c in CAMERA_CHANNELS] + ["lidar_pc"]
 REPORT_COLUMNS = ["token", "log_name", "status", "missing_files", "corrupt_files", "problems"]
+OPTION_CHECKS = {"parse": "bool", "max_tokens": "non_negative_int", "max_nonfinite_lidar": "fraction"}
 
 
 def parse_args(argv: list[str] | None) -> dict:
     """The tool's options (all argument handling lives here)."""
-    return parse_tool_args(argv, DEFAULTS, __doc__)
+    return parse_tool_args(argv, DEFAULTS, __doc__, checks=OPTION_CHECKS)
 
 
 def _sensor_list(text) -> list[str]:
@@ -68,7 +79,8 @@ def _frame_indices(frames: str, scene_filter: SceneFilter) -> list[int]:
 
 
 class _MapChecker:
-    """Resolves each map once and checks route roadblock ids against roadblocks and roadblock connectors."""
+    """Resolves each map once, validates its layers (MapAPI.check_layers) and checks route roadblock ids against
+    roadblocks and roadblock connectors."""
 
     def __init__(self, maps_root: Path):
         from navsim_io.maps import SemanticMapLayer, get_map_api
@@ -83,9 +95,16 @@ class _MapChecker:
         """(map problems, route problems) of one scene."""
         if map_name not in self._maps and map_name not in self._errors:
             try:
-                self._maps[map_name] = self._get_map_api(self.maps_root, map_name)
+                map_api = self._get_map_api(self.maps_root, map_name)
+                # layers load lazily: read the scoring layers (and any other present) now, so that a missing or
+                # mislabelled layer is found here, not deep inside a later job (a stand-in map may lack the check)
+                bad = [str(error) for error in getattr(map_api, "check_layers", list)()]
             except Exception as exc:  # any failure to open a map is a finding to report, not a crash
                 self._errors[map_name] = f"map '{map_name}' does not load from {self.maps_root}: {exc}"
+            else:
+                self._maps[map_name] = map_api
+                if bad:
+                    self._errors[map_name] = f"map '{map_name}' has bad layers: " + " ; ".join(bad)
         if map_name in self._errors:
             return [self._errors[map_name]], []
         map_api = self._maps[map_name]
@@ -96,15 +115,24 @@ class _MapChecker:
         return [], []
 
 
-def _check_file(path: Path, parse: bool) -> tuple[str, str] | None:
-    """(kind, message) of a problem with one sensor file, or None."""
+def _check_file(path: Path, parse: bool, max_nonfinite: float = DEFAULTS["max_nonfinite_lidar"]
+                ) -> tuple[str, str] | None:
+    """(kind, message) of a problem with one sensor file, or None; a point cloud whose share of points with a
+    non-finite value exceeds `max_nonfinite` is corrupt."""
     if not path.is_file():
         return "missing", f"missing {path}"
     if parse:
         try:
-            read_pcd(path) if path.suffix == ".pcd" else read_jpeg(path)
+            if path.suffix != ".pcd":
+                read_jpeg(path)
+                return None
+            points = read_pcd(path)
         except Exception as exc:  # report every unreadable blob with its reason
             return "corrupt", f"corrupt {path}: {exc}"
+        bad = int(np.count_nonzero(~np.isfinite(points).all(axis=0))) if points.size else 0
+        if bad > max_nonfinite * points.shape[1]:
+            return "corrupt", (f"corrupt {path}: {bad} of {points.shape[1]} points ({bad / points.shape[1]:.1%}) "
+                               f"have non-finite values, more than max_nonfinite_lidar={max_nonfinite:g}")
     return None
 
 
@@ -130,14 +158,18 @@ def check_dataset(options: dict) -> tuple[list[dict], dict]:
 
     rows: list[dict] = []
     logs: dict[str, list[dict]] = {}
+    token_files: dict[str, str] = {}  # frame token -> log file, to find a token in two logs
     wanted = None if scene_filter.log_names is None else set(scene_filter.log_names)
     for path in sorted(log_dir.glob("*.pkl")):
         if wanted is not None and path.stem not in wanted:
             continue
         try:
-            logs[path.stem] = read_log(path)
+            frames = read_log(path)
+            register_tokens(token_files, frames, path)  # DuplicateTokenError: this log repeats an earlier one's
         except (LogFormatError, OSError) as exc:
             rows.append({"token": "", "log_name": path.stem, "status": "bad_log", "problems": str(exc)})
+        else:
+            logs[path.stem] = frames
     for name in sorted((wanted or set()) - set(logs) - {r["log_name"] for r in rows}):
         rows.append({"token": "", "log_name": name, "status": "missing_log",
                      "problems": f"log {log_dir / (name + '.pkl')} listed by the split does not exist"})
@@ -151,7 +183,7 @@ def check_dataset(options: dict) -> tuple[list[dict], dict]:
     shard_index, shard_count = options["shard"]
     tokens = tokens[shard_index::shard_count]
     if options["max_tokens"]:
-        tokens = tokens[: int(options["max_tokens"])]
+        tokens = tokens[: options["max_tokens"]]
     config = SensorConfig.build_no_sensors()
     for name in sensors:
         setattr(config, name, indices)
@@ -164,7 +196,7 @@ def check_dataset(options: dict) -> tuple[list[dict], dict]:
             frame = window[i]
             for name in config.get_sensors_at_iteration(i):
                 relative = frame["lidar_path"] if name == "lidar_pc" else frame["cams"][name.upper()]["data_path"]
-                problem = _check_file(blobs / relative, bool(options["parse"]))
+                problem = _check_file(blobs / relative, options["parse"], options["max_nonfinite_lidar"])
                 if problem:
                     found[problem[0]] += 1
                     problems.append(f"frame {i} {name}: {problem[1]}")

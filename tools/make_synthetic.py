@@ -15,7 +15,14 @@ from pathlib import Path
 
 from navsim_io.config import parse_tool_args
 from navsim_io.paths import default_synthetic_root
-from navsim_io.synthetic import generate_dataset, get_preset
+from navsim_io.pipeline import run_command
+from navsim_io.synthetic import generate_dataset
+from navsim_io.synthetic.presets import tool_preset
+
+# What Ctrl-C leaves: the folder keeps its synthetic_dataset.partial stamp (no synthetic_dataset.json), so no command
+# takes it for a dataset; the commands that use the default dataset regenerate it, and so does this one.
+ON_INTERRUPT = ("rerun the same command to generate the dataset again (the interrupted one is marked "
+                "synthetic_dataset.partial, is never used as a dataset, and is replaced)")
 
 DEFAULTS = {"preset": "default", "seed": 0, "out": None, "workers": 2, "train_logs": None, "test_logs": None,
             "frames_per_log": None}
@@ -38,22 +45,27 @@ def print_statistics(meta: dict) -> None:
     print(f"\nnavtest filter: {meta['navtest_filter']}")
 
 
-def main(argv=None) -> None:
+def generate(argv) -> int:
     cfg = parse_tool_args(argv, DEFAULTS, __doc__)
-    overrides = {k: int(cfg[k]) for k in ("train_logs", "test_logs", "frames_per_log") if cfg[k] is not None}
-    preset = get_preset(str(cfg["preset"]), **overrides)
+    preset = tool_preset(cfg)  # every size / count checked (usage error naming the key)
     out = default_synthetic_root() if cfg["out"] is None else Path(cfg["out"])
     print(f"preset {preset.name}: {preset.train_logs} train + {preset.test_logs} test logs x {preset.frames_per_log} "
           f"frames, front cameras {preset.front_hw[1]}x{preset.front_hw[0]}, others {preset.other_hw[1]}x"
           f"{preset.other_hw[0]}, LiDAR {preset.lidar.rings}x{preset.lidar.azimuth_steps} beams -> {out}")
     start = time.perf_counter()
-    meta = generate_dataset(out, preset, seed=int(cfg["seed"]), workers=int(cfg["workers"]), progress=True)
-    elapsed = time.perf_counter() - start
+    meta = generate_dataset(out, preset, seed=cfg["seed"], workers=cfg["workers"], progress=True)
+    elapsed = max(time.perf_counter() - start, 1e-9)
     print_statistics(meta)
     size = _dir_size(out)
     print(f"\n{meta['frames']} frames in {elapsed:.1f} s ({meta['frames'] / elapsed:.1f} frames/s, "
           f"workers={cfg['workers']}); dataset size {size / 1e6:.1f} MB at {out}")
+    return 0
+
+
+def main(argv=None) -> int:
+    """Exit codes as every tool: 0 done, 2 usage error (bad preset / size / count, named), 130 interrupted."""
+    return run_command(lambda: generate(argv), on_interrupt=ON_INTERRUPT)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    raise SystemExit(main(sys.argv[1:]))

@@ -33,7 +33,7 @@ from torch.utils.data import Subset
 
 from e2e.agents import agent_section, build_agent
 from e2e.data import Dataset, collate
-from e2e.experiment import Experiment, experiment_root
+from e2e.experiment import Experiment, experiment_root, safe_experiment_name
 from e2e.render import render_report, select_best_worst
 from e2e.training import (TRAIN_DEFAULTS, dist_info, fit, init_runtime, load_checkpoint, load_model_state,
                           seed_everything, train_config)
@@ -173,7 +173,7 @@ def evaluate_agents(cfg: dict, agents: list, weights: dict, experiment: Experime
 
 def run(cfg: dict) -> int:
     info = dist_info()
-    experiment = Experiment(Path(cfg["exp_root"] or experiment_root()) / cfg["name"])
+    experiment = Experiment.named(cfg["name"], cfg["exp_root"] or experiment_root())
     if info.is_main:
         print("resolved config:\n" + dump_config(cfg), flush=True)
         experiment.prepare(cfg, metric_version=cfg["eval"]["metric"])
@@ -244,6 +244,8 @@ def parse_and_run(argv: list[str] | None) -> int:
     cfg = parse_args(argv)
     if cfg["eval"]["checkpoint"] not in ("best", "last"):
         raise ConfigError(f"eval.checkpoint must be best or last, got {cfg['eval']['checkpoint']!r}")
+    # before anything is written: the run directory must be one plain name inside exp_root
+    cfg["name"] = safe_experiment_name(cfg["name"], cfg["exp_root"] or experiment_root())
     return run(cfg)
 
 

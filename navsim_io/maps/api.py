@@ -1,6 +1,6 @@
 """MapAPI: nuPlan's `NuPlanMap` query surface (as NAVSIM uses it) over our GeoPackage reader.
 
-Semantics follow the devkit (nuplan_map.md §3.3, §4, §5): ids are the string form of the GPKG primary key;
+Semantics follow the devkit (docs/map_format.md): ids are the string form of the GPKG primary key;
 proximal queries return every object whose geometry intersects the axis-aligned square around the point, whole
 (lane connectors are found by their `lane_connectors` line, as in the devkit); relations come from the id columns.
 Layers are read on first use and indexed with one shapely STRtree each, so a query is a tree lookup, not a scan.
@@ -35,7 +35,7 @@ from navsim_io.maps.roots import DEFAULT_MAP_VERSION, normalize_map_name, resolv
 
 L = SemanticMapLayer
 LANE_CONNECTOR_POLYGONS = "gen_lane_connectors_scaled_width_polygons"
-# What PDMDrivableMap.from_simulation queries (NAVSIM pdm_occupancy_map.py; nuplan_map.md §5.2 step 4).
+# What PDMDrivableMap.from_simulation queries (NAVSIM pdm_occupancy_map.py; docs/map_format.md).
 DRIVABLE_MAP_LAYERS = (L.ROADBLOCK, L.ROADBLOCK_CONNECTOR, L.INTERSECTION, L.CARPARK_AREA)
 # What each table is read for, for the message of a missing layer.
 _TABLE_USES = {
@@ -459,7 +459,7 @@ class MapAPI:
     def get_drivable_area_map(self, point_xy, radius: float) -> list[DrivableAreaEntry]:
         """NAVSIM's PDM drivable-area map around a point: roadblock polygons, the polygons of every proximal
         roadblock's lanes and roadblock connector's lane connectors, intersections and carpark areas.
-        Roadblock-connector polygons themselves are not included (nuplan_map.md §5.2 step 4)."""
+        Roadblock-connector polygons themselves are not included (docs/map_format.md)."""
         entries: list[DrivableAreaEntry] = []
         proximal = self.get_proximal_map_objects(point_xy, radius, DRIVABLE_MAP_LAYERS)
         for layer in DRIVABLE_MAP_LAYERS:

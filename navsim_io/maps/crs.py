@@ -1,6 +1,6 @@
 """Coordinate reference systems of GeoPackage layers, and reprojection to the map's projected CRS.
 
-nuPlan reads every layer with `.to_crs(meta.projectedCoordSystem)` (nuplan_map.md §2.2-2.3), so the real files may
+nuPlan reads every layer with `.to_crs(meta.projectedCoordSystem)` (docs/map_format.md), so the real files may
 store lon/lat while the API speaks UTM metres. pyproj is imported only when a layer's CRS differs from the target,
 so files stored in their projected CRS (what our writer produces) need nothing beyond the standard library.
 
@@ -40,7 +40,7 @@ def srs_definition(epsg: int) -> tuple[str, str]:
     """(srs_name, WKT definition) for a gpkg_spatial_ref_sys row, built without pyproj.
 
     WGS 84 and its UTM zones are spelled out; any other code gets the definition "undefined", which GDAL accepts
-    because it resolves the CRS from organization + organization_coordsys_id (nuplan_map.md §2.3).
+    because it resolves the CRS from organization + organization_coordsys_id (docs/map_format.md).
     """
     if epsg == 4326:
         axes = ',AXIS["Latitude",NORTH],AXIS["Longitude",EAST],AUTHORITY["EPSG","4326"]]'

@@ -1,8 +1,8 @@
 """GeoPackage reading without GDAL: sqlite3 for the tables, the GeoPackage geometry header by hand, WKB by shapely.
 
-This mirrors what nuplan-devkit gets from pyogrio (nuplan_map.md §2.2): the primary key becomes a string id, every
+This mirrors what nuplan-devkit gets from pyogrio (docs/map_format.md): the primary key becomes a string id, every
 geometry is reprojected from its layer's srs_id to `meta.projectedCoordSystem`, and integer columns are read as
-nullable so that a NULL never turns ids into floats like "501.0" (§2.4). The header encoder lives here too, so the
+nullable so that a NULL never turns ids into floats like "501.0". The header encoder lives here too, so the
 writer and the reader agree on one byte layout.
 
 Opening a file checks only that it is a GeoPackage; each layer is validated when it is read: a missing table raises

@@ -1,4 +1,4 @@
-"""nuPlan's semantic layer enum and the GeoPackage layer schemas (nuplan_map.md §3-4).
+"""nuPlan's semantic layer enum and the GeoPackage layer schemas (docs/map_format.md).
 
 The writer and the reader share these tables so that a column the writer guarantees is exactly a column the reader
 relies on: one list of layers, geometry types, id columns and what each id column points at.
@@ -79,7 +79,7 @@ class LayerSchema:
 
 _INT, _REAL, _TEXT = "INTEGER", "REAL", "TEXT"
 
-# Layers that the devkit's NuPlanMap needs in a used location (nuplan_map.md §6 step 3), in writing order.
+# Layers that the devkit's NuPlanMap needs in a used location (docs/map_format.md), in writing order.
 LAYER_SCHEMAS: dict[str, LayerSchema] = {
     schema.name: schema
     for schema in (
@@ -148,7 +148,7 @@ LAYER_SCHEMAS: dict[str, LayerSchema] = {
     )
 }
 
-# traffic_lights is harmless when missing (nuplan_map.md §3.1); the writer always writes every other schema layer.
+# traffic_lights is harmless when missing (docs/map_format.md); the writer always writes every other schema layer.
 # The reader needs none of them up front: a layer is read when a query first needs it.
 OPTIONAL_LAYERS = frozenset({"traffic_lights"})
 MANDATORY_LAYERS = tuple(name for name in LAYER_SCHEMAS if name not in OPTIONAL_LAYERS)

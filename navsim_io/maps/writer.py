@@ -1,6 +1,6 @@
 """nuPlan GeoPackage writer (no GDAL): maps that our reader, nuplan-devkit and NAVSIM all accept.
 
-It follows every writer rule of nuplan_map.md (§2.4, §3, §6) and refuses input that breaks one, naming the layer,
+It follows every writer rule of docs/map_format.md and refuses input that breaks one, naming the layer,
 the record and the column. Output is deterministic: same input -> byte-identical file (fixed timestamps, fixed
 page size, rows in input order, one transaction).
 
@@ -197,7 +197,7 @@ def _column_value(path: Path, layer: str, index: int, fid: int, column: Column, 
     where = f"{_where(path, layer, index, fid)}: column '{column.name}'"
     if value is None:
         if column.default is REQUIRED:
-            raise MapFormatError(f"{where} is missing or None; it must be a non-NULL integer (nuplan_map.md §2.4)")
+            raise MapFormatError(f"{where} is missing or None; it must be a non-NULL integer (docs/map_format.md)")
         return fid if column.default is SELF_FID else column.default
     if column.ref_list:
         items = [item.strip() for item in value.split(",") if item.strip()] if isinstance(value, str) else list(value)

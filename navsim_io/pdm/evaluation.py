@@ -1,6 +1,6 @@
 """Score an agent over a split: per-token rows in NAVSIM's CSV format, failures reported, resumable, shardable.
 
-What users trust a benchmark run for (user_pain.md §3, §5, §10): every token either gets a score or a recorded
+What users trust a benchmark run for: every token either gets a score or a recorded
 reason why not (a bad trajectory, a token missing from the cache, a corrupt cache file, an agent exception), and a
 failed token is NaN and left out of the average exactly as NAVSIM's `run_pdm_score.py` does (`mean(skipna=True)`,
 `valid = all(valid)`), never a silent 0. Rows are appended to a working CSV as they are scored, so a killed run
@@ -8,7 +8,13 @@ resumes where it stopped; `shard=(i, n)` evaluates every n-th token and `merge_s
 the same CSV an unsharded run writes. Every output carries a stamp (metric version, git commit, package versions,
 resolved config) next to it.
 
-metric=v2 is NAVSIM's one-stage EPDMS (`run_pdm_score_one_stage.py`, pdm_score.md §6.6-6.7): the two-frame
+A run holds a lock on what it writes (`OutputLock`: `<out>/.<stem>.lock`, an `flock`ed file naming pid, host and
+start time), so a second run into the same output is refused instead of appending every row a second time; a
+lock left by a run that died is taken over with a warning. The stamp's identity includes the digest of the
+metric cache's sources (the hashed log and map files): rows scored before a log or map changed are rescored,
+never resumed. Split tokens that are in no log (`not_found`) go into the failures CSV and the stamp's counts.
+
+metric=v2 is NAVSIM's one-stage EPDMS (`run_pdm_score_one_stage.py`, docs/pdm_score.md): the two-frame
 extended comfort (EC) compares the agent's simulated states of a frame with those of the frame ~0.5 s before it
 in the same log, so it can only be computed once every token is scored. The working CSV therefore keeps each
 row's single-frame result (EC NaN, score /14) plus its log name, start time and frame type, and the simulated
@@ -19,6 +25,7 @@ states are kept per token next to it (`<stem>.states/`); the final CSV is derive
 from __future__ import annotations
 
 import csv
+import fcntl
 import hashlib
 import io
 import json
@@ -26,14 +33,17 @@ import math
 import multiprocessing
 import os
 import platform
+import shutil
+import socket
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -303,9 +313,11 @@ def read_score_csv(path: str | Path, metric: str) -> tuple[list[dict], dict]:
     return parsed[:-1], parsed[-1]
 
 
-def write_failures(path: Path, rows: Sequence[dict]) -> None:
-    failed = sorted((r for r in rows if not r["valid"]), key=lambda r: r["token"])
-    _write_csv(path, [["token", "error"], *([row["token"], row["error"]] for row in failed)])
+def write_failures(path: Path, rows: Sequence[dict], not_found: Mapping[str, str] | None = None) -> None:
+    """token, reason of every failed row and of every split token that is in no log (`not_found`)."""
+    failed = [(r["token"], r["error"]) for r in rows if not r["valid"]]
+    failed += [(token, reason) for token, reason in (not_found or {}).items()]
+    _write_csv(path, [["token", "error"], *(list(item) for item in sorted(failed))])
 
 
 # ------------------------------------------------------------------------------------------------ stamps
@@ -340,6 +352,164 @@ def run_stamp(metric: str, config: dict | None = None, **extra) -> dict:
             "packages": package_versions(), "config": config or {}, **extra}
 
 
+# ------------------------------------------------------------------------------------------------ output locks
+
+
+class OutputLockedError(EvaluationError):
+    """Another run is writing the same output; the message names the lock file and the pid holding it."""
+
+
+LOCK_SUFFIX = ".lock"
+_HELD_LOCKS: dict[str, list] = {}  # lock path -> [fd, depth, thread id] of the locks this process holds
+_HELD_GUARD = threading.Lock()
+
+
+def lock_path(out_dir: str | Path, stem: str) -> Path:
+    """`<out_dir>/.<stem>.lock` (hidden: the stale-result cleanup's `pdm_score*` / `shard_*` globs never see it)."""
+    return Path(out_dir) / f".{stem}{LOCK_SUFFIX}"
+
+
+def _read_holder(fd: int) -> dict:
+    try:
+        os.lseek(fd, 0, os.SEEK_SET)
+        text = os.read(fd, 65536).decode(errors="replace")
+        return json.loads(text) if text.strip() else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _pid_alive(pid) -> bool | None:
+    """Whether `pid` runs on this host (None when it cannot be told)."""
+    if not isinstance(pid, int) or pid <= 0:
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, owned by someone else
+        return True
+    except OSError:
+        return None
+    return True
+
+
+def _holder_text(holder: dict) -> str:
+    if not holder:
+        return "a process that has not written its pid yet"
+    text = f"pid {holder.get('pid')} on host {holder.get('host')} (started {holder.get('started')})"
+    if holder.get("host") == socket.gethostname() and _pid_alive(holder.get("pid")) is False:
+        text += "; that pid is not running, so one of its worker processes still holds the lock"
+    return text
+
+
+class OutputLock:
+    """Exclusive right to write the outputs `<stem>.*` of `out_dir`, for one process at a time.
+
+    `fcntl.flock` on `.<stem>.lock`, which holds the owner's pid, host and start time for the message a second
+    run gets; the kernel drops the lock when its process dies, and a file left by a dead run is taken over with a
+    warning naming it. Re-entrant in the thread that holds it (the CLI locks around its stale-result cleanup and
+    the evaluation, which locks again); another thread or process gets `OutputLockedError`.
+    """
+
+    def __init__(self, out_dir: str | Path, stem: str) -> None:
+        self.path = lock_path(out_dir, stem)
+
+    def __enter__(self) -> "OutputLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.release()
+
+    def _key(self) -> str:
+        return str(self.path.resolve())
+
+    def acquire(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        key = self._key()
+        with _HELD_GUARD:
+            held = _HELD_LOCKS.get(key)
+            if held is not None:
+                if held[2] != threading.get_ident():
+                    raise OutputLockedError(f"{self.path.parent} is being written by another thread of this "
+                                            f"process (lock file {self.path}, pid {os.getpid()})")
+                held[1] += 1
+                return
+            fd = self._lock_file()
+            _HELD_LOCKS[key] = [fd, 1, threading.get_ident()]
+
+    def _lock_file(self) -> int:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = _read_holder(fd)
+                os.close(fd)
+                raise OutputLockedError(
+                    f"{self.path.parent} is being written by another evaluation: lock file {self.path} is held by "
+                    f"{_holder_text(holder)}. Wait for it to finish or use another out= directory; two runs "
+                    f"into one output would mix their rows") from None
+            try:  # a holder that just finished unlinked the file we opened: lock the new one instead
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        previous = _read_holder(fd)
+        if previous:
+            print(f"warning: taking over the stale lock {self.path} of pid {previous.get('pid')} on host "
+                  f"{previous.get('host')} (started {previous.get('started')}), which is no longer running; "
+                  f"its outputs are resumed or redone as usual", file=sys.stderr, flush=True)
+        holder = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+                  "argv": sys.argv}
+        os.ftruncate(fd, 0)
+        os.lseek(fd, 0, os.SEEK_SET)
+        os.write(fd, json.dumps(holder).encode())
+        os.fsync(fd)
+        return fd
+
+    def release(self) -> None:
+        key = self._key()
+        with _HELD_GUARD:
+            held = _HELD_LOCKS.get(key)
+            if held is None:
+                return
+            held[1] -= 1
+            if held[1] > 0:
+                return
+            del _HELD_LOCKS[key]
+            try:
+                self.path.unlink(missing_ok=True)  # while still locked: a waiting opener re-checks the inode
+            finally:
+                os.close(held[0])
+
+
+def locks_held_by_others(out_dir: str | Path) -> list[tuple[Path, str]]:
+    """(lock file, holder) of every output lock in `out_dir` held by another process (or thread) right now."""
+    out_dir = Path(out_dir)
+    busy = []
+    for path in sorted(out_dir.glob(f".*{LOCK_SUFFIX}")) if out_dir.is_dir() else []:
+        with _HELD_GUARD:
+            held = _HELD_LOCKS.get(str(path.resolve()))
+        if held is not None:
+            if held[2] != threading.get_ident():
+                busy.append((path, f"another thread of this process (pid {os.getpid()})"))
+            continue
+        try:
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+        except FileNotFoundError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            busy.append((path, _holder_text(_read_holder(fd))))
+        finally:
+            os.close(fd)
+    return busy
+
+
 # ------------------------------------------------------------------------------------------------ the run
 
 
@@ -368,6 +538,7 @@ class EvaluationResult:
     seconds: float = 0.0
     resumed: int = 0
     counts: dict = field(default_factory=dict)
+    not_found: dict = field(default_factory=dict)  # split tokens in no log -> reason (not in `rows`)
 
     @property
     def failed(self) -> list[dict]:
@@ -385,8 +556,8 @@ _WORKER: dict = {}
 
 
 def _init_worker(cache_root: str, rebuild_hint: str, cache_metric: str | None, cache_dataset: str | None,
-                 metric: str) -> None:
-    _WORKER["cache"] = MetricCache(cache_root, rebuild_hint, cache_metric, cache_dataset)
+                 metric: str, sources: dict | None = None) -> None:
+    _WORKER["cache"] = MetricCache(cache_root, rebuild_hint, cache_metric, cache_dataset, sources)
     _WORKER["metric"] = metric
 
 
@@ -431,26 +602,51 @@ def run_agent(agent, scene_source, token: str, metric: str):
 
 def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out_dir: str | Path,
              metric: str = "v1.1", workers: int = 1, shard: tuple[int, int] | None = None,
-             config: dict | None = None, retry_failed: bool = False, progress: bool = True) -> EvaluationResult:
+             config: dict | None = None, retry_failed: bool = False, progress: bool = True,
+             not_found: Mapping[str, str] | None = None) -> EvaluationResult:
     """Evaluate `agent` on `tokens` (or this shard of them) and write the CSV, failures list and stamp.
 
     Agent inference runs in this process (a learned agent keeps its one GPU); scoring runs in `workers` processes.
-    Tokens already in the working CSV of `out_dir` are not redone (failed ones too, unless `retry_failed`).
+    Tokens already in the working CSV of `out_dir` are not redone (failed ones too, unless `retry_failed`), unless
+    the metric cache's sources changed since they were scored. The outputs are locked while the run writes them
+    (`OutputLockedError` for a second run). `not_found`: split tokens that are in no log (token -> reason), written
+    to the failures CSV and counted in the stamp; they have no row in the score CSV.
     """
     metric_columns(metric)
     if cache.metric not in (None, metric):
         raise EvaluationError(f"metric cache {cache.root} holds metric={cache.metric} references; "
                               f"metric={metric} needs its own cache")
-    out_dir = Path(out_dir)
+    with OutputLock(out_dir, output_stem(shard)):
+        return _evaluate(agent, tokens, scene_source, cache, Path(out_dir), metric, workers, shard, config,
+                         retry_failed, progress, dict(not_found or {}))
+
+
+def _same_identity(previous: dict, identity: dict, ignore: tuple[str, ...] = ()) -> bool:
+    keys = (set(previous) | set(identity)) - set(ignore)
+    return all(previous.get(k) == identity.get(k) for k in keys)
+
+
+def _evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out_dir: Path, metric: str,
+              workers: int, shard: tuple[int, int] | None, config: dict | None, retry_failed: bool, progress: bool,
+              not_found: dict[str, str]) -> EvaluationResult:
+    unique = list(dict.fromkeys(tokens))
+    if len(unique) != len(tokens):
+        print(f"warning: {len(tokens) - len(unique)} repeated tokens in the token list; each token is scored once",
+              file=sys.stderr, flush=True)
+    tokens = unique
     stem = output_stem(shard)
     stamp_path = out_dir / f"{stem}.json"
     identity = {"agent": agent.name(), "metric": metric, "metric_cache_version": cache_version(),
-                "tokens": _tokens_digest(tokens), "shard": list(shard) if shard else None}
+                "tokens": _tokens_digest(tokens), "shard": list(shard) if shard else None,
+                "sources": cache.sources_digest()}
+    rescore = False
     if stamp_path.is_file():
         previous = json.loads(stamp_path.read_text()).get("identity", {})
-        if previous and previous != identity:
-            raise EvaluationError(f"{out_dir} holds a different run ({previous}); this run is {identity}. "
-                                  f"Use another out= directory (or delete that one) instead of mixing results")
+        if previous and not _same_identity(previous, identity):
+            if not _same_identity(previous, identity, ignore=("sources",)):
+                raise EvaluationError(f"{out_dir} holds a different run ({previous}); this run is {identity}. "
+                                      f"Use another out= directory (or delete that one) instead of mixing results")
+            rescore = True  # same run, but a log or map file changed since its rows were scored
     out_dir.mkdir(parents=True, exist_ok=True)
     stamp = run_stamp(metric, config, identity=identity, started=time.strftime("%Y-%m-%d %H:%M:%S"))
     atomic_write_bytes(stamp_path, json.dumps(stamp, indent=1, default=str).encode())
@@ -460,6 +656,12 @@ def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out
     store = StateStore(out_dir / f"{stem}.states") if metric == "v2" else None
     wanted = set(todo_all)
     done = {t: r for t, r in log.read().items() if t in wanted}
+    if rescore and done:
+        print(f"{out_dir}: the metric cache's sources (log and map files) changed since its {len(done)} rows were "
+              f"scored; rescoring every token instead of resuming", flush=True)
+        done = {}
+        if store is not None:
+            shutil.rmtree(store.root, ignore_errors=True)
     if retry_failed:
         done = {t: r for t, r in done.items() if r["valid"]}
     if store is not None:  # a scored v2 row is only complete with its simulated states
@@ -480,7 +682,8 @@ def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out
     start = time.perf_counter()
     agent.initialize()
     pool = ProcessPoolExecutor(workers, mp_context=process_pool_context(), initializer=_init_worker,
-                               initargs=(str(cache.root), cache.rebuild_hint, cache.metric, cache.dataset, metric)) \
+                               initargs=(str(cache.root), cache.rebuild_hint, cache.metric, cache.dataset, metric,
+                                         cache.sources)) \
         if workers > 1 else None
     pending: dict[Future, str] = {}
     try:
@@ -511,13 +714,19 @@ def evaluate(agent, tokens: Sequence[str], scene_source, cache: MetricCache, out
     csv_path = out_dir / f"{stem}.csv"
     failures_path = out_dir / f"{stem}.failures.csv"
     avg = write_score_csv(csv_path, final_rows, metric)
-    write_failures(failures_path, final_rows)
+    not_found = {t: reason for t, reason in not_found.items() if t not in rows}
+    write_failures(failures_path, final_rows, not_found)
     counts = {"tokens": len(final_rows), "valid": sum(r["valid"] for r in final_rows),
               "failed": sum(not r["valid"] for r in final_rows), "resumed": resumed}
+    if not_found:
+        counts["not_found"] = len(not_found)
     stamp.update(finished=time.strftime("%Y-%m-%d %H:%M:%S"), seconds=round(seconds, 3), counts=counts,
                  average={c: avg[c] for c in metric_columns(metric)})
+    if not_found:
+        stamp["not_found"] = not_found
     atomic_write_bytes(stamp_path, json.dumps(stamp, indent=1, default=str).encode())
-    return EvaluationResult(final_rows, avg, csv_path, failures_path, stamp_path, metric, seconds, resumed, counts)
+    return EvaluationResult(final_rows, avg, csv_path, failures_path, stamp_path, metric, seconds, resumed, counts,
+                            not_found)
 
 
 def _tokens_digest(tokens: Sequence[str]) -> str:
@@ -548,18 +757,30 @@ def _progress_bar(total: int, initial: int, desc: str, enabled: bool):
 
 
 def merge_shards(out_dir: str | Path, metric: str | None = None) -> EvaluationResult:
-    """Join `shard_<i>_of_<n>.csv` files into `pdm_score.csv`; refuses missing, overlapping or mixed shards."""
+    """Join `shard_<i>_of_<n>.csv` files into `pdm_score.csv`; refuses missing, overlapping or mixed shards, and
+    shards still being written."""
     out_dir = Path(out_dir)
+    with OutputLock(out_dir, output_stem(None)):
+        return _merge_shards(out_dir, metric)
+
+
+def _merge_shards(out_dir: Path, metric: str | None) -> EvaluationResult:
     stamps = sorted(out_dir.glob("shard_*_of_*.json"))
     if not stamps:
         raise EvaluationError(f"no shard outputs (shard_<i>_of_<n>.json) in {out_dir}")
-    identities, commits = [], set()
+    busy = [(path, holder) for path, holder in locks_held_by_others(out_dir) if path.name.startswith(".shard_")]
+    if busy:
+        path, holder = busy[0]
+        raise OutputLockedError(f"{out_dir}: a shard is still being written (lock file {path} is held by {holder}); "
+                                f"merge after every shard has finished")
+    identities, commits, not_found = [], set(), {}
     for path in stamps:
         stamp = json.loads(path.read_text())
         if "finished" not in stamp:
             raise EvaluationError(f"{path}: shard did not finish; rerun it (it resumes) before merging")
         identities.append(stamp["identity"])
         commits.add(stamp.get("git_commit", "unknown"))
+        not_found.update(stamp.get("not_found") or {})
     counts = {tuple(i["shard"])[1] for i in identities}
     if len(counts) != 1:
         raise EvaluationError(f"{out_dir}: shards of different splittings {sorted(counts)}")
@@ -568,10 +789,11 @@ def merge_shards(out_dir: str | Path, metric: str | None = None) -> EvaluationRe
     if present != list(range(count)):
         missing = sorted(set(range(count)) - set(present))
         raise EvaluationError(f"{out_dir}: shard(s) {missing} of {count} missing; run them before merging")
-    keys = {(i["agent"], i["metric"], i["metric_cache_version"], i["tokens"]) for i in identities}
+    keys = {(i["agent"], i["metric"], i["metric_cache_version"], i["tokens"], i.get("sources")) for i in identities}
     if len(keys) != 1:
-        raise EvaluationError(f"{out_dir}: shards come from different runs {sorted(keys)}")
-    agent_name, shard_metric, cache_version_used, tokens_digest = keys.pop()
+        raise EvaluationError(f"{out_dir}: shards come from different runs {sorted(keys, key=str)} (agent, metric, "
+                              f"cache version, tokens, data sources); rerun the odd ones")
+    agent_name, shard_metric, cache_version_used, tokens_digest, sources = keys.pop()
     if metric is not None and metric != shard_metric:
         raise EvaluationError(f"{out_dir}: shards were scored with metric={shard_metric}, not {metric}")
     rows: dict[str, dict] = {}
@@ -593,18 +815,22 @@ def merge_shards(out_dir: str | Path, metric: str | None = None) -> EvaluationRe
     failures_path = out_dir / "pdm_score.failures.csv"
     stamp_path = out_dir / "pdm_score.json"
     avg = write_score_csv(csv_path, merged, shard_metric)
-    write_failures(failures_path, merged)
+    not_found = {t: reason for t, reason in not_found.items() if t not in rows}
+    write_failures(failures_path, merged, not_found)
     counts = {"tokens": len(merged), "valid": sum(r["valid"] for r in merged),
               "failed": sum(not r["valid"] for r in merged), "shards": count}
+    extra = {"not_found": not_found} if not_found else {}
+    if not_found:
+        counts["not_found"] = len(not_found)
     stamp = run_stamp(shard_metric, {}, identity={"agent": agent_name, "metric": shard_metric,
                                                   "metric_cache_version": cache_version_used,
-                                                  "tokens": tokens_digest, "shard": None},
+                                                  "tokens": tokens_digest, "shard": None, "sources": sources},
                       merged_from=[p.name for p in stamps], shard_git_commits=sorted(commits), counts=counts,
                       average={c: avg[c] for c in metric_columns(shard_metric)},
-                      finished=time.strftime("%Y-%m-%d %H:%M:%S"))
+                      finished=time.strftime("%Y-%m-%d %H:%M:%S"), **extra)
     atomic_write_bytes(stamp_path, json.dumps(stamp, indent=1, default=str).encode())
     return EvaluationResult(sorted(merged, key=lambda r: r["token"]), avg, csv_path, failures_path, stamp_path,
-                            shard_metric, counts=counts)
+                            shard_metric, counts=counts, not_found=not_found)
 
 
 # ------------------------------------------------------------------------------------------------ summary
@@ -628,4 +854,7 @@ def summary_table(results: dict[str, EvaluationResult]) -> str:
             lines.append(f"  failed [{name}] {row['token']}: {row['error']}")
         if len(result.failed) > 5:
             lines.append(f"  ... {len(result.failed) - 5} more failures in {result.failures_path}")
+        if result.not_found:
+            lines.append(f"  not found [{name}] {len(result.not_found)} split tokens are in no scene of the logs "
+                         f"(not scored, not in the average; listed in {result.failures_path})")
     return "\n".join(lines)

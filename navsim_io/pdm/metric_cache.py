@@ -9,6 +9,12 @@ A file holds two npz members: the JSON header and one byte blob with every array
 `<root>/<log_name>/<token>.npz` plus `<root>/cache_info.json` (version, split, build config). The version
 stamp combines a format number with a fingerprint of the `PDMWorld` schema, so any change to the world's fields
 invalidates old caches automatically instead of mis-loading them.
+
+Every entry also records what it was built from (`source`, see `file_identity` / `source_key`): the log pickle
+(size, mtime_ns, SHA-256 of its bytes), the map file (the same), and the scene window (history / future frames).
+The builder hashes each log and map once per build; an entry whose source no longer matches is rebuilt, and a
+cache opened with the expected sources (`MetricCache(sources=...)`) refuses such an entry on load
+(`MetricCacheStaleError`) instead of scoring against a world the data no longer describes.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import functools
 import hashlib
 import importlib
 import json
+import os
 import typing
 from pathlib import Path
 from typing import Any, Iterable
@@ -45,6 +52,14 @@ class MetricCacheError(RuntimeError):
 
 class MetricCacheVersionError(MetricCacheError):
     """A cache written by a different version of the code: it must be rebuilt, never silently reused."""
+
+
+class MetricCacheStaleError(MetricCacheVersionError):
+    """An entry built from a log or map file (or scene window) that has changed since: rebuild, never reuse."""
+
+
+class MetricCacheMetricError(MetricCacheVersionError):
+    """A cache (or entry) of another metric version where this build would write: refused, never overwritten."""
 
 
 class MetricCacheDatasetError(MetricCacheError):
@@ -94,6 +109,64 @@ def _schema_digest() -> str:
 def cache_version() -> str:
     """`<format>-<schema hash>`: changes whenever the file layout or the PDMWorld fields change."""
     return f"{CACHE_FORMAT}-{_schema_digest()}"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Sources: what an entry was built from.
+
+_HASH_CHUNK = 1 << 20
+
+
+def file_identity(path: str | Path) -> dict:
+    """A file's name, size, mtime_ns and the SHA-256 of its bytes (read once, in 1 MiB chunks).
+
+    The hash decides whether an entry is current (a copied dataset with new mtimes stays valid; an edited log with
+    the same size does not); size and mtime only help a person see what changed.
+    """
+    path = Path(path)
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        stat = os.fstat(fh.fileno())
+        while chunk := fh.read(_HASH_CHUNK):
+            digest.update(chunk)
+    return {"file": str(path), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": digest.hexdigest()}
+
+
+def source_key(source: dict | None) -> str | None:
+    """The part of a source stamp that decides reuse: the content hashes of log and map, the map name and the
+    scene window; never paths or times (a dataset moved or copied elsewhere keeps its cache)."""
+    if not source:
+        return None
+    log, map_file = source.get("log") or {}, source.get("map") or {}
+    return json.dumps({"log": log.get("sha256"), "map": map_file.get("sha256"), "map_name": map_file.get("name"),
+                       "scene": source.get("scene")}, sort_keys=True)
+
+
+def describe_source_change(old: dict | None, new: dict) -> str:
+    """What differs between the source an entry was built from (`old`) and the data now (`new`), in words."""
+    if not old:
+        return "the entry records no source (built before sources were stamped)"
+    changes = []
+    for part, what in (("log", "log file"), ("map", "map file")):
+        before, after = old.get(part) or {}, new.get(part) or {}
+        if before.get("sha256") != after.get("sha256") or before.get("name") != after.get("name"):
+            name = after.get("file") or after.get("name") or before.get("file")
+            if after.get("error"):
+                changes.append(f"{what} {name} cannot be read now ({after['error']})")
+            else:
+                changes.append(f"{what} {name} changed (size {before.get('size')} -> {after.get('size')}, sha256 "
+                               f"{str(before.get('sha256'))[:12]} -> {str(after.get('sha256'))[:12]})")
+    if old.get("scene") != new.get("scene"):
+        changes.append(f"scene window changed ({old.get('scene')} -> {new.get('scene')})")
+    return "; ".join(changes) or "its source stamp differs"
+
+
+def sources_digest(sources: dict[str, dict] | None) -> str | None:
+    """One short id of a build's sources (log name -> source stamp); None when unknown."""
+    if sources is None:
+        return None
+    text = "\n".join(f"{log}:{source_key(stamp)}" for log, stamp in sorted(sources.items()))
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -211,18 +284,19 @@ def _hashable(key: Any) -> Any:
 
 
 def save_world(path: str | Path, world: PDMWorld, log_name: str = "", metric: str = "v1.1",
-               dataset: str | None = None) -> Path:
+               dataset: str | None = None, source: dict | None = None) -> Path:
     """Write one world atomically (temp file + rename), so an interrupted build never leaves a half file.
 
     `metric` records which PDM-Closed the reference came from: NAVSIM's v1.1 and v2 caches differ (the planner
     selects its proposal with that version's scorer), so a cache serves one metric. `dataset` records the dataset
-    id (navsim_io.pipeline.dataset_id) the scene came from, checked on load.
+    id (navsim_io.pipeline.dataset_id) the scene came from, checked on load. `source` records the log / map files
+    and scene window the world was built from (see `source_key`), checked by the builder and on load.
     """
     path = Path(path)
     encoder = _Encoder()
     tree = encoder.encode(world)
     meta = {"version": cache_version(), "metric": metric, "dataset": dataset, "token": world.token,
-            "log_name": log_name, "world": tree}
+            "log_name": log_name, "source": source, "world": tree}
     arrays = {META_KEY: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), BLOB_KEY: encoder.blob()}
     atomic_write(path, lambda fh: np.savez(fh, **arrays))
     return path
@@ -255,10 +329,20 @@ def check_dataset(path: Path, meta: dict, dataset: str | None, rebuild_hint: str
             f"(leave metric_cache= unset) or rebuild this one: {hint}")
 
 
+def check_source(path: Path, meta: dict, source: dict | None, rebuild_hint: str = "") -> None:
+    """Raise `MetricCacheStaleError` if the entry was built from other data than `source` (None: no check)."""
+    if source is not None and source_key(meta.get("source")) != source_key(source):
+        hint = rebuild_hint or "rebuild the metric cache (python tools/eval_navsim.py mode=cache ...)"
+        raise MetricCacheStaleError(
+            f"metric cache file {path} (token {meta.get('token')}) is stale: "
+            f"{describe_source_change(meta.get('source'), source)} since it was built. Rebuild it: {hint}")
+
+
 def load_world(path: str | Path, rebuild_hint: str = "", metric: str | None = None,
-               dataset: str | None = None) -> PDMWorld:
+               dataset: str | None = None, source: dict | None = None) -> PDMWorld:
     """Read one world; a version (or metric) mismatch raises `MetricCacheVersionError` with the fix, an entry of
-    another dataset `MetricCacheDatasetError`."""
+    another dataset `MetricCacheDatasetError`, an entry built from other log / map contents than `source`
+    `MetricCacheStaleError`."""
     path = Path(path)
     meta, blob = _read(path, with_blob=True)
     expected = cache_version()
@@ -272,6 +356,7 @@ def load_world(path: str | Path, rebuild_hint: str = "", metric: str | None = No
         raise MetricCacheVersionError(
             f"metric cache file {path} (token {meta.get('token')}) was built for metric={meta.get('metric')}, not "
             f"metric={metric} (PDM-Closed's reference differs between versions). Use that metric's cache: {hint}")
+    check_source(path, meta, source, rebuild_hint)
     try:
         world = _decode(meta["world"], blob)
     except Exception as exc:
@@ -283,14 +368,19 @@ def load_world(path: str | Path, rebuild_hint: str = "", metric: str | None = No
 
 
 class MetricCache:
-    """A cache directory: token -> file lookup, version, metric and dataset checks and the cache's info stamp."""
+    """A cache directory: token -> file lookup, version, metric, dataset and source checks and the cache's info stamp.
+
+    `sources` (log name -> source stamp, set by the builder from the data it just hashed) makes every load and
+    `is_current` also check that an entry was built from the log and map files as they are now.
+    """
 
     def __init__(self, root: str | Path, rebuild_hint: str = "", metric: str | None = None,
-                 dataset: str | None = None) -> None:
+                 dataset: str | None = None, sources: dict[str, dict] | None = None) -> None:
         self.root = Path(root)
         self.rebuild_hint = rebuild_hint
         self.metric = metric  # None: accept entries of any metric
         self.dataset = dataset  # None: accept entries of any dataset
+        self.sources = sources  # None: do not check what entries were built from
         self._paths: dict[str, Path] | None = None
 
     def path_for(self, log_name: str, token: str) -> Path:
@@ -317,6 +407,15 @@ class MetricCache:
         """The log a cached token belongs to (its entry's folder); frames are paired per log for v2 EC."""
         return self.paths[token].parent.name
 
+    def expected_source(self, token: str) -> dict | None:
+        """The source stamp the entry of `token` must carry now (None when the sources are unknown)."""
+        if self.sources is None or token not in self.paths:
+            return None
+        return self.sources.get(self.log_name(token))
+
+    def sources_digest(self) -> str | None:
+        return sources_digest(self.sources)
+
     def load(self, token: str) -> PDMWorld:
         """The world of `token`; a missing token is a `KeyError` naming the cache directory."""
         if token not in self.paths:
@@ -325,22 +424,36 @@ class MetricCache:
                 raise KeyError(f"token {token} is not in the metric cache {self.root}: its build failed ({cause})")
             raise KeyError(f"token {token} is not in the metric cache {self.root}; build it first "
                            f"({self.rebuild_hint or 'see tools/eval_navsim.py --help'})")
-        return load_world(self.paths[token], self.rebuild_hint, self.metric, self.dataset)
+        return load_world(self.paths[token], self.rebuild_hint, self.metric, self.dataset,
+                          self.expected_source(token))
 
-    def is_current(self, token: str) -> bool:
-        """True if the entry exists, is readable and has this code's version and metric (a build may skip it).
+    def problem(self, token: str) -> str | None:
+        """Why the entry of `token` must be (re)built, or None if it is current: 'absent', 'unreadable',
+        'version', 'metric' (an entry of the other metric version) or 'source' (its log / map changed).
 
         An entry of another dataset raises `MetricCacheDatasetError`: it is not stale but foreign, and replacing
         it silently would break the other dataset's evaluations (force a rebuild to replace it).
         """
         if token not in self.paths:
-            return False
+            return "absent"
         try:
             meta = read_meta(self.paths[token])
         except MetricCacheError:
-            return False
+            return "unreadable"
         check_dataset(self.paths[token], meta, self.dataset, self.rebuild_hint)
-        return meta.get("version") == cache_version() and (self.metric is None or meta.get("metric") == self.metric)
+        if meta.get("version") != cache_version():
+            return "version"
+        if self.metric is not None and meta.get("metric") != self.metric:
+            return "metric"
+        expected = self.expected_source(token)
+        if expected is not None and source_key(meta.get("source")) != source_key(expected):
+            return "source"
+        return None
+
+    def is_current(self, token: str) -> bool:
+        """True if the entry exists, is readable, has this code's version and metric and (when the sources are
+        known) was built from the log and map files as they are now: a build may skip it."""
+        return self.problem(token) is None
 
     def info(self) -> dict:
         path = self.root / INFO_FILE
@@ -367,5 +480,6 @@ class MetricCache:
 
 
 def missing_tokens(cache: MetricCache, tokens: Iterable[str]) -> list[str]:
-    """Tokens that need (re)building: absent, unreadable or of another version."""
+    """Tokens that need (re)building: absent, unreadable, of another version or metric, or (when the cache knows
+    its sources) built from a log or map file that has changed since."""
     return [t for t in tokens if not cache.is_current(t)]

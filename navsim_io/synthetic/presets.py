@@ -8,10 +8,97 @@ any camera from the schema.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from typing import Any, Callable, Mapping
 
+from navsim_io.config import ConfigError, check_float, check_int
 from navsim_io.synthetic.lidar import LidarSpec
 from navsim_io.synthetic.simulation import TrafficConfig
+
+# One scene spans NUM_HISTORY + NUM_FUTURE = 4 + 10 frames of a log: a shorter log has no scene at all. (The writer
+# owns those constants and imports this module, so the sum is repeated here; tests/test_synthetic_faults.py checks
+# that the two agree.)
+MIN_FRAMES_PER_LOG = 4 + 10
+
+
+# ------------------------------------------------------------------------------------- validation: key -> rule
+# Every size / count of a preset and of tools/make_synthetic.py is declared once, in the tables below; a rule is
+# navsim_io.config's shared check (check_int / check_float: strings refused, an integral float accepted as its int)
+# with this key's bounds, and true / false refused too (check_int alone takes them as 1 / 0). `apply_rules` runs a
+# table and returns the normalised values; the first bad value raises ConfigError naming its (dotted) key.
+
+Rule = Callable[[Any, str], Any]  # (value, name for the message) -> normalised value, or ConfigError
+
+
+def int_rule(minimum: int | None = None, maximum: int | None = None, optional: bool = False,
+             why: str = "") -> Rule:
+    def rule(value: Any, name: str) -> int | None:
+        if isinstance(value, bool):  # check_int would take true as 1 (bool is a numbers.Real)
+            bounds = f" >= {minimum}" if maximum is None else f" in [{minimum}, {maximum}]"
+            raise ConfigError(f"{name}{why} must be an integer{bounds if minimum is not None else ''}, got {value!r}")
+        return check_int(value, name + why, minimum=minimum, maximum=maximum, optional=optional)
+    return rule
+
+
+def float_rule(minimum: float | None = None, maximum: float | None = None, exclusive_minimum: bool = False,
+               below_maximum: bool = False) -> Rule:
+    """A finite float in the bounds; `below_maximum` excludes the maximum itself (e.g. a dropout rate < 1)."""
+    def rule(value: Any, name: str) -> float:
+        number = check_float(value, name, minimum=minimum, maximum=maximum, exclusive_minimum=exclusive_minimum)
+        if below_maximum and number >= maximum:
+            raise ConfigError(f"{name} must be a finite number below {maximum}, got {value!r}")
+        return number
+    return rule
+
+
+def image_hw_rule(value: Any, name: str) -> tuple[int, int]:
+    if not isinstance(value, (tuple, list)) or len(value) != 2:
+        raise ConfigError(f"{name} must be a pair [height, width] of positive integers, got {value!r}")
+    positive = int_rule(1)
+    return positive(value[0], f"{name}[0] (height)"), positive(value[1], f"{name}[1] (width)")
+
+
+FRAMES_WHY = f" (one scene is {MIN_FRAMES_PER_LOG} frames: 4 history + 10 future)"
+PROBABILITY = float_rule(0.0, 1.0)
+
+PRESET_RULES: dict[str, Rule] = {
+    # a split may be empty (tools/bench_synthetic.py makes test logs only), the dataset may not: Preset.__post_init__
+    "train_logs": int_rule(0),
+    "test_logs": int_rule(0),
+    "frames_per_log": int_rule(MIN_FRAMES_PER_LOG, why=FRAMES_WHY),
+    "front_hw": image_hw_rule,
+    "other_hw": image_hw_rule,
+    "jpeg_quality": int_rule(1, 100),
+    "lidar.rings": int_rule(1),
+    "lidar.azimuth_steps": int_rule(1),
+    "lidar.min_elevation_deg": float_rule(-90.0, 90.0),
+    "lidar.max_elevation_deg": float_rule(-90.0, 90.0),
+    "lidar.max_range": float_rule(0.0, exclusive_minimum=True),
+    "lidar.range_noise": float_rule(0.0),
+    "lidar.dropout": float_rule(0.0, 1.0, below_maximum=True),
+    "traffic.density": float_rule(0.0),
+    "traffic.pedestrians": int_rule(0),
+    "traffic.lead_prob": PROBABILITY,
+    "traffic.lead_brake_prob": PROBABILITY,
+    "traffic.brake_prob": PROBABILITY,
+    "traffic.start_stopped_prob": PROBABILITY,
+}
+
+
+def _lookup(values: Any, key: str) -> Any:
+    for part in key.split("."):
+        values = getattr(values, part) if is_dataclass(values) else values[part]
+    return values
+
+
+def apply_rules(values: Any, rules: Mapping[str, Rule], source: str = "") -> dict[str, Any]:
+    """{key: normalised value} for every key of `rules` (dotted keys reach into mappings and dataclasses); the
+    first value that breaks its rule raises ConfigError "<source>option '<key>' must be ..."."""
+    return {key: rule(_lookup(values, key), f"{source}option '{key}'") for key, rule in rules.items()}
+
+
+def _preset_values(preset: "Preset") -> dict[str, Any]:
+    return {f.name: getattr(preset, f.name) for f in fields(preset)}
 
 
 @dataclass(frozen=True)
@@ -26,6 +113,27 @@ class Preset:
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     jpeg_quality: int = 88
 
+    def __post_init__(self) -> None:
+        """Every size and count is checked (and normalised, e.g. 30.0 -> 30) whenever a preset is built, also by
+        `replace` / get_preset's overrides; ConfigError naming the field otherwise."""
+        where = f"synthetic preset '{self.name}': "
+        clean = apply_rules(self, PRESET_RULES, where)
+        nested: dict[str, dict[str, Any]] = {}
+        for key, value in clean.items():
+            if "." in key:
+                section, sub = key.split(".", 1)
+                nested.setdefault(section, {})[sub] = value
+            else:
+                object.__setattr__(self, key, value)  # frozen: the dataclass idiom for __post_init__
+        for section, values in nested.items():
+            object.__setattr__(self, section, replace(getattr(self, section), **values))
+        if self.train_logs + self.test_logs < 1:
+            raise ConfigError(f"{where}train_logs + test_logs must be at least 1, got {self.train_logs} + "
+                              f"{self.test_logs} (the dataset would be empty)")
+        if self.lidar.min_elevation_deg >= self.lidar.max_elevation_deg:
+            raise ConfigError(f"{where}lidar.min_elevation_deg ({self.lidar.min_elevation_deg}) must be below "
+                              f"lidar.max_elevation_deg ({self.lidar.max_elevation_deg})")
+
 
 PRESETS = {
     "tiny": Preset("tiny", 1, 1, 30, (144, 256), (36, 64), LidarSpec(rings=16, azimuth_steps=360, max_range=60.0),
@@ -36,8 +144,46 @@ PRESETS = {
 }
 
 
-def get_preset(name: str, **overrides) -> Preset:
-    """A preset by name, optionally with fields replaced (e.g. train_logs=3)."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown synthetic preset {name!r}; choose one of {sorted(PRESETS)}")
+def preset_name_rule(value: Any, name: str) -> str:
+    if not isinstance(value, str) or value not in PRESETS:
+        raise ConfigError(f"{name} must be one of the synthetic presets {', '.join(sorted(PRESETS))}, "
+                          f"got {value!r}")
+    return value
+
+
+def out_rule(value: Any, name: str) -> str | None:
+    if value is not None and (not isinstance(value, str) or not value.strip()):
+        raise ConfigError(f"{name} must be a directory path (or null for the default data dir), got {value!r}")
+    return value
+
+
+# tools/make_synthetic.py's keys. Its logs overrides must be positive: every consumer reads navtrain and navtest.
+TOOL_RULES: dict[str, Rule] = {
+    "preset": preset_name_rule,
+    "seed": int_rule(0),
+    "workers": int_rule(1),
+    "out": out_rule,
+    "train_logs": int_rule(1, optional=True),
+    "test_logs": int_rule(1, optional=True),
+    "frames_per_log": int_rule(MIN_FRAMES_PER_LOG, optional=True, why=FRAMES_WHY),
+}
+
+
+def get_preset(name: str, /, **overrides) -> Preset:
+    """A preset by name, optionally with fields replaced (e.g. train_logs=3); ConfigError (a ValueError) for an
+    unknown name, an unknown field or a value that breaks PRESET_RULES, naming it."""
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ConfigError(f"unknown synthetic preset {name!r}; choose one of {', '.join(sorted(PRESETS))}")
+    known = [f.name for f in fields(Preset) if f.name != "name"]  # a preset keeps its name
+    unknown = sorted(set(overrides) - set(known))
+    if unknown:
+        raise ConfigError(f"synthetic preset '{name}': unknown field(s) {unknown} (known: {', '.join(known)})")
     return replace(PRESETS[name], **overrides) if overrides else PRESETS[name]
+
+
+def tool_preset(cfg: dict[str, Any]) -> Preset:
+    """The preset tools/make_synthetic.py asks for: its keys checked against TOOL_RULES (and written back into `cfg`
+    normalised), then the logs / frames overrides applied (the result is checked against PRESET_RULES)."""
+    cfg.update(apply_rules(cfg, TOOL_RULES))
+    overrides = {k: cfg[k] for k in ("train_logs", "test_logs", "frames_per_log") if cfg[k] is not None}
+    return get_preset(cfg["preset"], **overrides)

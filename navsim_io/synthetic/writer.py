@@ -18,6 +18,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import shutil
+import signal
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -27,7 +28,7 @@ from navsim_io.geometry import absolute_to_relative_se2, rotate_vectors
 from navsim_io.logs import CAMERA_CHANNELS, LIDAR_CHANNEL, link_frames, make_frame, write_log
 from navsim_io.maps.writer import write_maps_root
 from navsim_io.scene import SceneFilter
-from navsim_io.fileio import atomic_write_bytes
+from navsim_io.fileio import atomic_write
 from navsim_io.sensors import write_jpeg, write_pcd
 from navsim_io.splits import write_split
 from navsim_io.synthetic.camera import CameraRenderer, PreparedParts, camera_rig
@@ -157,18 +158,22 @@ def log_jobs(out: Path, preset: Preset, seed: int) -> list[LogJob]:
 
 
 def _prepare(out: Path) -> None:
-    """Clear a previous (or interrupted) synthetic dataset in `out`; refuse to touch a folder that is not one."""
+    """Clear a previous (or interrupted) synthetic dataset in `out`; refuse to touch a folder that is not one.
+
+    Order matters for an interruption at any point: PARTIAL is written before the old stamp goes, and the stamp goes
+    before any content, so the folder is at every moment either complete (MARKER) or marked partial (PARTIAL)."""
     ours = (out / MARKER).exists() or (out / PARTIAL).exists()
     if out.exists() and any(out.iterdir()) and not ours:
         raise FileExistsError(f"{out}: not empty and not a synthetic dataset (no {MARKER}); choose another out=")
-    for sub in ("maps", "navsim_logs", "sensor_blobs", "splits", MARKER):
+    out.mkdir(parents=True, exist_ok=True)
+    (out / PARTIAL).write_text("generation in progress or interrupted; rerun to regenerate\n")
+    (out / MARKER).unlink(missing_ok=True)
+    for sub in ("maps", "navsim_logs", "sensor_blobs", "splits"):
         path = out / sub
         if path.is_dir():
             shutil.rmtree(path)
         elif path.exists():
             path.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    (out / PARTIAL).write_text("generation in progress or interrupted; rerun to regenerate\n")
 
 
 def generate_dataset(out, preset: Preset, seed: int = 0, workers: int = 1, progress: bool = True) -> dict:
@@ -202,9 +207,18 @@ def generate_dataset(out, preset: Preset, seed: int = 0, workers: int = 1, progr
             "navtest_constant_velocity_solved": sum(1 for v in cv_scores.values()
                                                     if v is not None and v >= CV_SOLVED_PDMS),
             "navtest_unscored": sum(1 for v in cv_scores.values() if v is None)}
-    atomic_write_bytes(out / MARKER, (json.dumps(meta, indent=1, sort_keys=True) + "\n").encode())
-    (out / PARTIAL).unlink()
+    # The completion stamp, last: every file above is written (each atomically) before it appears, and it appears
+    # whole (temporary file + rename, fsynced). PARTIAL goes after it, so there is no moment with neither.
+    stamp = (json.dumps(meta, indent=1, sort_keys=True) + "\n").encode()
+    atomic_write(out / MARKER, lambda handle: handle.write(stamp), fsync=True)
+    (out / PARTIAL).unlink(missing_ok=True)
     return meta
+
+
+def _ignore_sigint() -> None:
+    """Pool workers leave Ctrl-C to the parent, which stops the pool and reports the interruption once (instead of
+    every worker printing its own KeyboardInterrupt traceback)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _run(jobs: list[LogJob], workers: int, progress: bool) -> list[dict]:
@@ -213,19 +227,21 @@ def _run(jobs: list[LogJob], workers: int, progress: bool) -> list[dict]:
         from tqdm import tqdm
         bar = tqdm(total=len(jobs), unit="log", desc="synthetic logs")
     results = []
-    if workers <= 1:
-        for job in jobs:
-            results.append(generate_log(job))
-            if bar:
-                bar.update(1)
-    else:
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
-        # imap returns results in job order, so the output does not depend on scheduling
-        with ctx.Pool(workers) as pool:
-            for result in pool.imap(generate_log, jobs, chunksize=1):
-                results.append(result)
+    try:
+        if workers <= 1:
+            for job in jobs:
+                results.append(generate_log(job))
                 if bar:
                     bar.update(1)
-    if bar:
-        bar.close()
+        else:
+            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+            # imap returns results in job order, so the output does not depend on scheduling
+            with ctx.Pool(workers, initializer=_ignore_sigint) as pool:
+                for result in pool.imap(generate_log, jobs, chunksize=1):
+                    results.append(result)
+                    if bar:
+                        bar.update(1)
+    finally:
+        if bar:
+            bar.close()
     return results
