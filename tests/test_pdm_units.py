@@ -133,6 +133,24 @@ def test_interpolation_single_sighting_span_and_heading_unwrap():
     assert v2.num_steps == 41
 
 
+def test_interpolation_bridges_gaps_between_sightings_and_keeps_tracks_apart():
+    tracks = _tracks({
+        "gap": ("vehicle", {0: (0.0, 0.0, 0.0, 4.0, 2.0, 2.0, 0.0), 3: (6.0, 3.0, 0.3, 4.0, 2.0, 4.0, 0.0),
+                            4: (8.0, 3.0, 0.3, 4.0, 2.0, 4.0, 0.0)}),  # unseen at 0.5 s and 1.0 s
+        "late": ("bicycle", {6: (50.0, 1.0, 1.0, 2.0, 1.0, 1.0, 1.0), 8: (51.0, 2.0, 1.2, 2.0, 1.0, 1.0, 1.0)}),
+        "never": ("vehicle", {}),
+    })
+    obs = interpolate_observation(tracks, 5.0)
+    assert obs.tokens == ["gap", "late"]  # a track never seen in the horizon is dropped
+    gap, late = 0, 1
+    assert list(np.flatnonzero(obs.present[:, gap])) == list(range(0, 21))  # 0 .. 2.0 s, through the gap
+    np.testing.assert_allclose(obs.boxes[[0, 5, 10, 15, 20], gap, 0], [0.0, 2.0, 4.0, 6.0, 8.0], atol=1e-12)
+    np.testing.assert_allclose(obs.boxes[5, gap, 1], 1.0, atol=1e-12)  # a third of the way from y 0 to 3
+    assert list(np.flatnonzero(obs.present[:, late])) == list(range(30, 41))  # 3.0 .. 4.0 s only
+    np.testing.assert_allclose(obs.boxes[35, late, :3], [50.5, 1.5, 1.1], atol=1e-12)
+    assert obs.first_speed[late] == pytest.approx(np.sqrt(2.0))  # its first 10 Hz appearance (t = 3.0 s)
+
+
 def _world(agents=None, polygons=None, **kw):
     polygons = polygons if polygons is not None else [
         MapPolygon("rb", "roadblock", shapely.box(-50, -1.75, 150, 5.25)),

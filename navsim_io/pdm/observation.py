@@ -44,44 +44,81 @@ class Observation:
                            self.first_speed[keep])
 
 
+def _interp_columns(values: np.ndarray, seen_times: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                    t: np.ndarray) -> np.ndarray:
+    """np.interp of every track at once: values (F, N) at sighting times, lo/hi (K, N) the bracketing sightings
+    of step times t (K,) (lo == hi at a sighting or at the last one): NumPy's arithmetic, so the same bits."""
+    n = np.arange(values.shape[1])
+    v_lo, v_hi = values[lo, n], values[hi, n]
+    x_lo, x_hi = seen_times[lo], seen_times[hi]
+    exact = (x_lo == t[:, None]) | (lo == hi)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = (v_hi - v_lo) / (x_hi - x_lo)
+        out = slope * (t[:, None] - x_lo) + v_lo
+    return np.where(exact, v_lo, out)
+
+
 def interpolate_observation(agents: AgentTracks, horizon_s: float) -> Observation:
-    """10 Hz observation over [0, horizon_s] from the 2 Hz sightings, as `_interpolate_gt_observation` does."""
+    """10 Hz observation over [0, horizon_s] from the 2 Hz sightings, as `_interpolate_gt_observation` does.
+
+    All tracks at once: each step takes the last sighting at or before it and the next one after it (gaps are
+    bridged linearly between sightings), exactly as `np.interp` over a track's own sightings would.
+    """
     num_sightings = int(round(horizon_s / SIGHTING_INTERVAL_S)) + 1
     sighting_times = np.arange(num_sightings, dtype=float) * SIGHTING_INTERVAL_S
     step_times = np.arange(int(horizon_s / STEP_S) + 1, dtype=float) * STEP_S
-    num_steps, num_tracks = len(step_times), agents.num_tracks
+    num_tracks = agents.num_tracks
     frames = min(num_sightings, agents.num_frames)
-
-    present = np.zeros((num_steps, num_tracks), dtype=bool)
-    boxes = np.zeros((num_steps, num_tracks, 5))
-    velocities = np.zeros((num_steps, num_tracks, 2))
+    if frames == 0 or num_tracks == 0:
+        return Observation([], [], np.zeros((len(step_times), 0), bool), np.zeros((len(step_times), 0, 5)),
+                           np.zeros((len(step_times), 0, 4, 2)), np.zeros(0, bool), np.zeros(0))
+    seen = agents.present[:frames].astype(bool)
+    keep = seen.any(axis=0)
     is_agent = np.array([t in AGENT_TYPES for t in agents.types], dtype=bool)
-    keep = np.zeros(num_tracks, dtype=bool)
-    for n in range(num_tracks):
-        seen = np.flatnonzero(agents.present[:frames, n])
-        if len(seen) == 0:
-            continue
-        keep[n] = True
-        first = agents.boxes[seen[0], n]
-        length, width = first[3], first[4]
-        velocity = agents.velocities[seen, n] if is_agent[n] else np.zeros((len(seen), 2))
-        if len(seen) == 1:
-            present[:, n] = True
-            boxes[:, n] = [first[0], first[1], first[2], length, width]
-            velocities[:, n] = velocity[0]
-            continue
-        times = sighting_times[seen]
-        inside = (step_times >= times[0]) & (step_times <= times[-1])
-        t = step_times[inside]
-        heading = np.unwrap(agents.boxes[seen, n, 2])
-        present[inside, n] = True
-        boxes[inside, n, 0] = np.interp(t, times, agents.boxes[seen, n, 0])
-        boxes[inside, n, 1] = np.interp(t, times, agents.boxes[seen, n, 1])
-        boxes[inside, n, 2] = wrap_angle(np.interp(t, times, heading))
-        boxes[inside, n, 3] = length
-        boxes[inside, n, 4] = width
-        velocities[inside, n, 0] = np.interp(t, times, velocity[:, 0])
-        velocities[inside, n, 1] = np.interp(t, times, velocity[:, 1])
+    frame_idx = np.arange(frames)
+    # Last sighting at or before each frame (forward fill), first sighting after it (backward fill).
+    last_seen = np.maximum.accumulate(np.where(seen, frame_idx[:, None], -1), axis=0)
+    next_seen = np.minimum.accumulate(np.where(seen, frame_idx[:, None], frames)[::-1], axis=0)[::-1]
+    first, last = next_seen[0], last_seen[-1]
+    times = sighting_times[:frames]
+    # Per step, the frame at or before it (by the same float comparison np.interp makes).
+    step_frame = np.searchsorted(times, step_times, side="right") - 1
+    valid_step = step_frame >= 0
+    step_frame = np.clip(step_frame, 0, frames - 1)
+    lo = last_seen[step_frame]  # (K, N), -1 before the first sighting
+    after = np.minimum(step_frame + 1, frames - 1)
+    hi = np.where((step_frame + 1 < frames)[:, None], next_seen[after], frames)
+    hi = np.where(hi >= frames, lo, hi)  # past the last sighting: hold (only reached at the last one)
+    single = seen.sum(axis=0) == 1
+    inside = valid_step[:, None] & (lo >= 0) & (step_times[:, None] <= times[np.maximum(last, 0)][None])
+    present = np.where(single[None], keep[None], inside & keep[None])
+    lo, hi = np.where(single[None], first[None], np.maximum(lo, 0)), np.where(single[None], first[None], hi)
+    lo, hi = np.where(present, lo, 0), np.where(present, hi, 0)
+
+    boxes = np.zeros((len(step_times), num_tracks, 5))
+    velocities = np.zeros((len(step_times), num_tracks, 2))
+    first_box = agents.boxes[np.minimum(first, frames - 1), np.arange(num_tracks)]  # size: first sighting
+    # Heading unwrapped over each track's own sightings: pack them to the front, unwrap, scatter back.
+    order = np.argsort(~seen, axis=0, kind="stable")  # (F, N): seen frames first, in time order
+    packed = np.take_along_axis(agents.boxes[:frames, :, 2], order, axis=0)
+    count = seen.sum(axis=0)
+    row = np.arange(frames)[:, None]
+    packed = np.where(row < count[None], packed, np.take_along_axis(packed, np.maximum(count - 1, 0)[None],
+                                                                      axis=0))
+    unwrapped = np.empty_like(packed)
+    np.put_along_axis(unwrapped, order, np.unwrap(packed, axis=0), axis=0)
+    t = step_times
+    boxes[..., 0] = _interp_columns(agents.boxes[:frames, :, 0], times, lo, hi, t)
+    boxes[..., 1] = _interp_columns(agents.boxes[:frames, :, 1], times, lo, hi, t)
+    boxes[..., 2] = wrap_angle(_interp_columns(unwrapped, times, lo, hi, t))
+    boxes[..., 3] = first_box[:, 3]
+    boxes[..., 4] = first_box[:, 4]
+    vel = np.where(is_agent[None, :, None], agents.velocities[:frames], 0.0)
+    velocities[..., 0] = _interp_columns(vel[..., 0], times, lo, hi, t)
+    velocities[..., 1] = _interp_columns(vel[..., 1], times, lo, hi, t)
+    boxes = np.where(single[None, :, None], first_box[None, :, :5], boxes)  # seen once: frozen, heading as logged
+    boxes = np.where(present[..., None], boxes, 0.0)
+    velocities = np.where(present[..., None], velocities, 0.0)
 
     first_step = np.argmax(present, axis=0)
     first_velocity = velocities[first_step, np.arange(num_tracks)]
