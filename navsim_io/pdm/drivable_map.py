@@ -15,8 +15,7 @@ class DrivableMap:
         self.ids = [p.id for p in polygons]
         self.layers = [p.layer for p in polygons]
         self.geometries = np.array([p.polygon for p in polygons], dtype=object)
-        for geom in self.geometries:
-            shapely.prepare(geom)
+        shapely.prepare(self.geometries)
         self.bounds = shapely.bounds(self.geometries).reshape(-1, 4) if len(polygons) else np.zeros((0, 4))
         layers = np.array(self.layers, dtype=object)
         self.drivable = np.isin(layers, DRIVABLE_LAYERS) if len(polygons) else np.zeros(0, bool)

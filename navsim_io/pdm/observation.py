@@ -46,16 +46,30 @@ class Observation:
 
 def _interp_columns(values: np.ndarray, seen_times: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                     t: np.ndarray) -> np.ndarray:
-    """np.interp of every track at once: values (F, N) at sighting times, lo/hi (K, N) the bracketing sightings
-    of step times t (K,) (lo == hi at a sighting or at the last one): NumPy's arithmetic, so the same bits."""
+    """np.interp of every track at once: values (F, N, D) at sighting times, lo/hi (K, N) the bracketing
+    sightings of step times t (K,) (lo == hi at a sighting or at the last one): NumPy's arithmetic, same bits."""
     n = np.arange(values.shape[1])
-    v_lo, v_hi = values[lo, n], values[hi, n]
-    x_lo, x_hi = seen_times[lo], seen_times[hi]
-    exact = (x_lo == t[:, None]) | (lo == hi)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        slope = (v_hi - v_lo) / (x_hi - x_lo)
-        out = slope * (t[:, None] - x_lo) + v_lo
+    v_lo, v_hi = values[lo, n], values[hi, n]  # (K, N, D)
+    x_lo, x_hi = seen_times[lo][..., None], seen_times[hi][..., None]
+    exact = (x_lo == t[:, None, None]) | (lo == hi)[..., None]
+    span = np.where(exact, 1.0, x_hi - x_lo)
+    out = (v_hi - v_lo) / span * (t[:, None, None] - x_lo) + v_lo
     return np.where(exact, v_lo, out)
+
+
+def _unwrap_sightings(heading: np.ndarray, seen: np.ndarray, last_seen: np.ndarray) -> np.ndarray:
+    """np.unwrap of each track's headings over its own sightings (F, N), in place at the sighting frames.
+
+    The same steps as np.unwrap on the compacted sequence: each sighting's difference to the previous sighting,
+    its correction, and their running sum (the unseen frames add exact zeros to it).
+    """
+    previous = np.vstack([np.full((1, heading.shape[1]), -1), last_seen[:-1]])
+    counted = seen & (previous >= 0)
+    dd = np.where(counted, heading - np.take_along_axis(heading, np.maximum(previous, 0), axis=0), 0.0)
+    ddmod = np.mod(dd + np.pi, 2.0 * np.pi) - np.pi
+    ddmod = np.where((ddmod == -np.pi) & (dd > 0), np.pi, ddmod)
+    correction = np.where(counted & (np.abs(dd) >= np.pi), ddmod - dd, 0.0)
+    return heading + np.cumsum(correction, axis=0)
 
 
 def interpolate_observation(agents: AgentTracks, horizon_s: float) -> Observation:
@@ -96,26 +110,16 @@ def interpolate_observation(agents: AgentTracks, horizon_s: float) -> Observatio
     lo, hi = np.where(present, lo, 0), np.where(present, hi, 0)
 
     boxes = np.zeros((len(step_times), num_tracks, 5))
-    velocities = np.zeros((len(step_times), num_tracks, 2))
     first_box = agents.boxes[np.minimum(first, frames - 1), np.arange(num_tracks)]  # size: first sighting
-    # Heading unwrapped over each track's own sightings: pack them to the front, unwrap, scatter back.
-    order = np.argsort(~seen, axis=0, kind="stable")  # (F, N): seen frames first, in time order
-    packed = np.take_along_axis(agents.boxes[:frames, :, 2], order, axis=0)
-    count = seen.sum(axis=0)
-    row = np.arange(frames)[:, None]
-    packed = np.where(row < count[None], packed, np.take_along_axis(packed, np.maximum(count - 1, 0)[None],
-                                                                      axis=0))
-    unwrapped = np.empty_like(packed)
-    np.put_along_axis(unwrapped, order, np.unwrap(packed, axis=0), axis=0)
-    t = step_times
-    boxes[..., 0] = _interp_columns(agents.boxes[:frames, :, 0], times, lo, hi, t)
-    boxes[..., 1] = _interp_columns(agents.boxes[:frames, :, 1], times, lo, hi, t)
-    boxes[..., 2] = wrap_angle(_interp_columns(unwrapped, times, lo, hi, t))
+    unwrapped = _unwrap_sightings(agents.boxes[:frames, :, 2], seen, last_seen)
+    vel = np.where(is_agent[None, :, None], agents.velocities[:frames], 0.0)
+    values = np.concatenate([agents.boxes[:frames, :, :2], unwrapped[..., None], vel], axis=-1)  # (F, N, 5)
+    interpolated = _interp_columns(values, times, lo, hi, step_times)
+    boxes[..., :2] = interpolated[..., :2]
+    boxes[..., 2] = wrap_angle(interpolated[..., 2])
     boxes[..., 3] = first_box[:, 3]
     boxes[..., 4] = first_box[:, 4]
-    vel = np.where(is_agent[None, :, None], agents.velocities[:frames], 0.0)
-    velocities[..., 0] = _interp_columns(vel[..., 0], times, lo, hi, t)
-    velocities[..., 1] = _interp_columns(vel[..., 1], times, lo, hi, t)
+    velocities = interpolated[..., 3:]
     boxes = np.where(single[None, :, None], first_box[None, :, :5], boxes)  # seen once: frozen, heading as logged
     boxes = np.where(present[..., None], boxes, 0.0)
     velocities = np.where(present[..., None], velocities, 0.0)
