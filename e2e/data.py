@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -23,7 +22,10 @@ from safetensors.torch import save
 from tqdm import tqdm
 
 from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder
+from navsim_io.dataset import dataset_id
 from navsim_io.fileio import atomic_write_bytes
+from navsim_io.parallel import pool_context
+from navsim_io.paths import DatasetPaths
 
 CACHE_FORMAT_VERSION = "1"
 SUFFIX = ".safetensors"
@@ -101,6 +103,11 @@ def read_entry(path: Path, digest: str) -> dict[str, torch.Tensor]:
         raise FeatureCacheError(f"{path}: cache entry missing; build the cache first") from None
     except (OSError, ValueError, RuntimeError, KeyError, SafetensorError) as exc:
         raise FeatureCacheError(f"{path}: unreadable cache entry ({exc}); delete it and rebuild") from None
+
+
+def feature_cache_root(paths: DatasetPaths) -> Path:
+    """Default training feature cache of a dataset (the builders' settings key entries inside it)."""
+    return paths.exp_root / "training_cache" / dataset_id(paths.data_root)
 
 
 # ---------------------------------------------------------------------------------------------------- building
@@ -185,7 +192,7 @@ def build_feature_cache(scene_loader, feature_builders, target_builders, cache_p
         _WORKER_STATE.update(loader=scene_loader, features=list(feature_builders), targets=list(target_builders),
                              cache_path=cache_path, force=force)
         try:
-            context = multiprocessing.get_context("fork")
+            context = pool_context(inherit=True)  # the workers read the loader from _WORKER_STATE
             chunks = list(_chunks(items, chunk_size))
             with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
                 for chunk, count in zip(chunks, pool.map(_worker_run, chunks)):

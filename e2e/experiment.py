@@ -15,15 +15,12 @@ from __future__ import annotations
 
 import json
 import os
-import platform
-import sys
-import time
 from pathlib import Path
 from typing import Any, Mapping
 
 from navsim_io.config import ConfigError, dump_config
 from navsim_io.paths import DatasetPaths
-from navsim_io.pdm.evaluation import git_commit, package_versions
+from navsim_io.provenance import package_versions, run_stamp
 from navsim_io.fileio import atomic_write_bytes
 
 # The model side of the stack, on top of the evaluator's stamp packages (navsim_io never imports torch, so it does
@@ -42,17 +39,8 @@ def all_package_versions() -> dict[str, str]:
 
 
 def run_metadata(metric_version: str | None = None, **extra: Any) -> dict[str, Any]:
-    """Provenance for any output: git commit, package versions, metric version, host, command line, UTC time."""
-    out = {
-        "git_commit": git_commit(),  # "<sha>", "<sha>-dirty" or "unknown"
-        "packages": all_package_versions(),
-        "metric_version": metric_version,
-        "platform": platform.platform(),
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv and sys.argv[0] else None,
-        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    }
-    out.update(extra)
-    return out
+    """Provenance for any output (`navsim_io.provenance.run_stamp` with the torch stack's versions)."""
+    return run_stamp(MODEL_PACKAGES, metric_version, **extra)
 
 
 def write_text_atomic(path: Path, text: str) -> None:

@@ -21,8 +21,8 @@ import numpy as np
 
 from e2e.features import stitch_cameras
 from navsim_io.geometry import absolute_to_relative_points, box_corners
-from navsim_io.pdm.ego import footprint_coords
 from navsim_io.sensors import CameraCalibration, project_points
+from navsim_io.vehicle import LENGTH, REAR_AXLE_TO_CENTER, WIDTH
 
 # RGB colours
 PLAN_COLOR = (230, 40, 40)
@@ -215,7 +215,8 @@ def render_bev(plan: Plan | None, gt: np.ndarray | None = None, bev: BevScene | 
         for box, name in zip(bev.boxes, bev.box_names):
             corners = box_corners(*box)
             _poly(image, view, corners, BOX_COLORS.get(name, OTHER_BOX_COLOR), 2)
-    _poly(image, view, footprint_coords(np.zeros(3))[:4], EGO_COLOR, 2)  # the Pacifica at the rear-axle origin
+    ego = box_corners(REAR_AXLE_TO_CENTER, 0.0, 0.0, LENGTH, WIDTH)  # the Pacifica at the rear-axle origin
+    _poly(image, view, ego, EGO_COLOR, 2)
     if gt is not None:
         _path(image, view, gt, GT_COLOR, 2)
     if plan is not None:

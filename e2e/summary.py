@@ -16,16 +16,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from e2e.agents import agent_section, build_agent
-from e2e.features import lidar_resolution
+from e2e.agents import build_agent, resolved_agent_config
+from e2e.agents.transfuser.features import lidar_resolution
 from navsim_io.config import apply_overrides, read_yaml
-
-
-def resolved_agent_config(agent_yaml: dict) -> dict:
-    """Every model key of the agent in an agent YAML (`agent: <name>` + keys), as the agent resolves them."""
-    section = agent_section(agent_yaml)
-    name = section["agent"]
-    return {"agent": name, **build_agent(name, section).config}
 
 
 def load_agent_config(path: str | Path, overrides: list[str] | None = None) -> dict:

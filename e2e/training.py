@@ -21,31 +21,26 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import errno
 import io
 import json
 import math
-import os
-import pickle
-import random
-import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
+from e2e.checkpoints import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_checkpoint, load_model_state, load_weights,
+                             save_checkpoint)
 from e2e.experiment import Experiment, run_metadata, write_text_atomic
+from e2e.runtime import (DistInfo, ShardSampler, amp_dtype, derived_seed, init_runtime, seed_everything, to_device,
+                         worker_init)
 from navsim_io.config import ConfigError, merge
-from navsim_io.fileio import atomic_write
-
-CHECKPOINT_FORMAT = "demo-e2e-checkpoint"
-CHECKPOINT_VERSION = 1
 
 # Every key the `train:` section accepts (unknown keys are errors, via navsim_io.config.merge).
 TRAIN_DEFAULTS: dict[str, Any] = {
@@ -94,298 +89,6 @@ def train_config(section: Mapping | None) -> dict[str, Any]:
         if not isinstance(cfg[key], int) or cfg[key] < 1:
             raise ConfigError(f"train.{key} must be a positive integer, got {cfg[key]!r}")
     return cfg
-
-
-# ----------------------------------------------------------------------------------------------- device, DDP, AMP
-
-
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-
-def dist_info() -> DistInfo:
-    """Rank / world size from torchrun's environment variables (single process when unset)."""
-    return DistInfo(int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)),
-                    int(os.environ.get("LOCAL_RANK", 0)))
-
-
-def resolve_device(name: str = "auto", info: DistInfo | None = None) -> torch.device:
-    """The one place that maps `device=auto|cpu|cuda|cuda:N` (and the DDP local rank) to a torch.device."""
-    info = info or dist_info()
-    name = str(name).lower()
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise RuntimeError(f"device={name} requested but torch.cuda.is_available() is False")
-        if name == "cuda":
-            name = f"cuda:{info.local_rank}"  # torchrun's LOCAL_RANK; 0 for a single process
-        device = torch.device(name)
-        torch.cuda.set_device(device)
-        return device
-    if name != "cpu":
-        raise ConfigError(f"device must be auto, cpu, cuda or cuda:N, got '{name}'")
-    return torch.device("cpu")
-
-
-def setup_distributed(device: torch.device) -> DistInfo:
-    """Join torchrun's process group (nccl on CUDA, gloo on CPU); a no-op for a single process."""
-    info = dist_info()
-    if info.enabled and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    return info
-
-
-def init_runtime(cfg: Mapping[str, Any]) -> tuple[torch.device, DistInfo]:
-    """Determinism, device, process group and thread count from a resolved `train:` section (idempotent)."""
-    configure_determinism(cfg["deterministic"])  # before CUDA initialises (cuBLAS workspace)
-    device = resolve_device(cfg["device"], dist_info())
-    info = setup_distributed(device)
-    if cfg["threads"]:
-        torch.set_num_threads(int(cfg["threads"]))
-    return device, info
-
-
-def amp_dtype(amp: Any, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype for `train.amp` on this device; None = full precision (always on CPU)."""
-    if device.type != "cuda" or amp in ("off", False, None):
-        return None
-    if amp == "auto":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return {"bf16": torch.bfloat16, "fp16": torch.float16}[amp]
-
-
-def configure_determinism(enabled: bool) -> None:
-    """Deterministic kernels where PyTorch has them (warn-only: e.g. grid_sample backward on CUDA has none)."""
-    if enabled:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # needed by deterministic cuBLAS
-    torch.use_deterministic_algorithms(enabled, warn_only=True)
-    torch.backends.cudnn.deterministic = enabled
-    torch.backends.cudnn.benchmark = not enabled
-
-
-def to_device(batch: Any, device: torch.device) -> Any:
-    """Move nested dicts/lists/tuples of tensors to `device`."""
-    if isinstance(batch, torch.Tensor):
-        return batch.to(device, non_blocking=device.type == "cuda")
-    if isinstance(batch, Mapping):
-        return {k: to_device(v, device) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)):
-        return type(batch)(to_device(v, device) for v in batch)
-    return batch
-
-
-# ---------------------------------------------------------------------------------------------------- seeding
-
-
-def derived_seed(*parts: int) -> int:
-    """A well-mixed 63-bit seed from integers (so (seed, epoch, rank) streams never overlap)."""
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1, np.uint64)[0] >> np.uint64(1))
-
-
-def seed_everything(seed: int) -> None:
-    """Seed python, numpy and torch (all devices)."""
-    random.seed(seed)
-    np.random.seed(seed % 2**32)
-    torch.manual_seed(seed)
-
-
-def _worker_init(worker_id: int) -> None:
-    """DataLoader workers: numpy / random from the worker's torch seed (itself derived from the loader generator)."""
-    seed = torch.initial_seed()
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
-class ShardSampler(Sampler[int]):
-    """Validation indices `rank::world_size`, unshuffled and unpadded, so summed losses are exact under DDP."""
-
-    def __init__(self, length: int, info: DistInfo):
-        self.indices = list(range(info.rank, length, info.world_size))
-
-    def __iter__(self) -> Iterator[int]:
-        return iter(self.indices)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-
-# ------------------------------------------------------------------------------------------------- checkpoints
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be read or written: missing, truncated, not ours, unsafe, or a failed save. The
-    message names the file and what to do about it."""
-
-
-def _damaged_hint(path: Path) -> str:
-    if path.name == "last.pt":
-        return ("the run's resume point itself is damaged: delete it and rerun to retrain from scratch, or replace it "
-                "with a good copy (best.pt or an epoch_NNN.pt of the same run) to resume from there")
-    return ("re-create it: retrain, or resume the run that wrote it from its checkpoints/last.pt "
-            "(train.resume=true), or copy it again if it was transferred")
-
-
-def _torch_load(path: str | Path, map_location: str | torch.device = "cpu", key: str | None = None) -> Any:
-    """torch.load(weights_only=True) with every failure turned into a CheckpointError naming `path`.
-
-    `key` (optional) is the config key that named the file (e.g. train.init_checkpoint), prefixed to the messages.
-    No code from the file runs: the weights-only unpickler refuses anything but tensors and plain containers.
-    """
-    path = Path(path)
-    where = f"{key}: " if key else ""
-    if not path.exists():
-        raise CheckpointError(f"{where}checkpoint not found: {path}")
-    if not path.is_file():
-        raise CheckpointError(f"{where}checkpoint {path} is not a file")
-    try:
-        with open(path, "rb"):
-            pass
-    except OSError as exc:  # permissions and the like: the file is there but cannot be opened
-        raise CheckpointError(f"{where}could not read checkpoint {path}: {exc.strerror or exc}") from None
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as exc:
-        if "Weights only load failed" not in str(exc):
-            raise CheckpointError(_damaged_message(path, key)) from None
-        found = re.search(r"GLOBAL (\S+)", str(exc))
-        what = f" (it references {found.group(1)})" if found else ""
-        raise CheckpointError(f"{where}checkpoint {path} contains objects other than tensors and plain containers"
-                              f"{what} and was refused for safety; nothing from it was run. Use a checkpoint "
-                              f"saved as plain state dicts (as e2e.training writes them)") from None
-    except RuntimeError as exc:
-        text = str(exc)
-        if "device" in text.lower() and "weights_only" not in text:  # e.g. CUDA tensors on a CPU-only machine
-            raise CheckpointError(f"{where}could not load checkpoint {path}: {text.splitlines()[0]}") from None
-        raise CheckpointError(_damaged_message(path, key)) from None
-    except Exception:  # a damaged file breaks torch's reader in many ways: EOFError, KeyError, IndexError,
-        # UnicodeDecodeError, ValueError, OSError (seek past the end), besides miniz's RuntimeErrors
-        raise CheckpointError(_damaged_message(path, key)) from None
-
-
-def _damaged_message(path: Path, key: str | None) -> str:
-    try:
-        size = path.stat().st_size
-    except OSError:
-        size = "?"
-    where = f"{key}: " if key else ""
-    return (f"{where}checkpoint {path} is truncated or not a torch checkpoint (size {size} bytes); "
-            f"{_damaged_hint(path)}")
-
-
-def save_checkpoint(path: str | Path, state: Mapping[str, Any]) -> None:
-    """torch.save, atomically and fsynced: readers never see a partial checkpoint, and a failed save (disk full)
-    leaves the previous file at `path` as it was and raises CheckpointError."""
-    path = Path(path)
-    try:
-        atomic_write(path, lambda handle: torch.save(dict(state), handle), fsync=True)
-    except (OSError, RuntimeError) as exc:
-        full = isinstance(exc, OSError) and exc.errno == errno.ENOSPC
-        reason = "disk full" if full else "disk full?"
-        detail = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).splitlines()[0].strip()
-        kept = "the previous checkpoint there is unchanged" if path.is_file() else "nothing was written there"
-        raise CheckpointError(f"could not write checkpoint {path}: {reason} ({detail}); {kept}. Free space (or "
-                              f"choose another exp_root) and rerun to resume from the last complete "
-                              f"checkpoint") from None
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
-                    key: str | None = None) -> dict[str, Any]:
-    """Load one of our checkpoints with weights_only=True (no code from the file runs) and check its format.
-
-    Every problem (missing, truncated, unsafe, another format) raises CheckpointError naming the file."""
-    path = Path(path)
-    state = _torch_load(path, map_location, key)
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} file (field 'format' is "
-                              f"{state.get('format') if isinstance(state, dict) else type(state).__name__!r})")
-    if state.get("format_version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format_version {state.get('format_version')} is not supported "
-                              f"(this code reads {CHECKPOINT_VERSION})")
-    if not isinstance(state.get("model"), Mapping):
-        raise CheckpointError(f"{path}: {CHECKPOINT_FORMAT} file without model weights (no 'model' state dict)")
-    return state
-
-
-def extract_state_dict(state: Any, source: str = "checkpoint") -> dict[str, torch.Tensor]:
-    """Model weights from our checkpoint ('model'), a Lightning/NAVSIM .ckpt ('state_dict', 'agent.' prefix
-    stripped) or a bare state dict."""
-    if isinstance(state, Mapping) and state.get("format") == CHECKPOINT_FORMAT:
-        if not isinstance(state.get("model"), Mapping):
-            raise CheckpointError(f"{source}: {CHECKPOINT_FORMAT} file without model weights (no 'model' state dict)")
-        return dict(state["model"])
-    if isinstance(state, Mapping) and isinstance(state.get("state_dict"), Mapping):
-        weights = state["state_dict"]
-        return {k[len("agent."):] if k.startswith("agent.") else k: v for k, v in weights.items()}
-    if isinstance(state, Mapping) and state and all(isinstance(v, torch.Tensor) for v in state.values()):
-        return dict(state)
-    raise CheckpointError(f"{source}: holds no model weights (expected keys 'model' or 'state_dict', or a state "
-                          f"dict)")
-
-
-def load_weights(model: nn.Module, path: str | Path, strict: bool = True, key: str = "train.init_checkpoint",
-                 strict_hint: str | None = "set train.init_checkpoint_strict=false to load the matching part",
-                 ) -> tuple[list[str], list[str]]:
-    """Load local pretrained weights into `model` (weights_only=True); never silently loads nothing.
-
-    Returns (missing, unexpected) key lists. With `strict`, any mismatch is an error listing the keys; without it,
-    mismatching keys (including shape mismatches) are skipped and reported, but zero matching keys is still an
-    error (a failure seen in public NAVSIM agents: a checkpoint that was never actually loaded). `key` (the config
-    key naming the file) and `strict_hint` (how to load a partial match) go into the CheckpointError messages.
-    """
-    path = Path(path)
-    weights = extract_state_dict(_torch_load(path, "cpu", key), str(path))
-    own = model.state_dict()
-    shape_mismatch = [k for k, v in weights.items() if k in own and tuple(own[k].shape) != tuple(v.shape)]
-    usable = {k: v for k, v in weights.items() if k in own and k not in shape_mismatch}
-    missing = sorted(set(own) - set(usable))
-    unexpected = sorted(set(weights) - set(own)) + sorted(shape_mismatch)
-    if strict and (missing or unexpected):
-        raise CheckpointError(f"{path}: weights do not match the model: {len(missing)} missing "
-                              f"{missing[:8]}, {len(unexpected)} unexpected or wrong-shaped {unexpected[:8]}"
-                              + (f" ({strict_hint})" if strict_hint else ""))
-    if not usable:
-        raise CheckpointError(f"{path}: no parameter name/shape matches the model; nothing would be loaded")
-    model.load_state_dict(usable, strict=False)
-    return missing, unexpected
-
-
-def load_model_state(model: nn.Module, state: Mapping[str, Any], path: str | Path) -> None:
-    """Strictly load a checkpoint's model weights; a mismatch names the file and the commit that wrote it."""
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        commit = (state.get("metadata") or {}).get("git_commit")
-        raise CheckpointError(f"{path}: its weights do not fit {type(model).__name__} as built now (the code or "
-                              f"the config changed since git commit {commit} wrote it): {exc}") from None
-
-
-def agent_from_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> nn.Module:
-    """Rebuild a trained agent from one of our checkpoints: the registry config saved in it, then its weights."""
-    from e2e.agents import build_agent  # e2e.agents imports this module (load_weights)
-
-    state = load_checkpoint(path, map_location=map_location)
-    config = dict(state.get("agent_config") or {})
-    config.pop("checkpoint_path", None)  # the weights come from this file
-    name = config.get("agent") or state["agent"]
-    try:
-        agent = build_agent(name, config)
-    except KeyError as exc:
-        raise CheckpointError(f"{path}: agent '{name}' is not registered ({exc}); list the module that registers "
-                              f"it in e2e.agents.AGENT_MODULES") from None
-    load_model_state(agent, state, path)
-    return agent.to(map_location)
 
 
 def config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
@@ -563,7 +266,7 @@ def fit(
                                        seed=cfg["seed"], drop_last=False)
     loader_generator = torch.Generator()
     common = dict(num_workers=cfg["num_workers"], collate_fn=collate_fn, pin_memory=device.type == "cuda",
-                  worker_init_fn=_worker_init, generator=loader_generator)
+                  worker_init_fn=worker_init, generator=loader_generator)
     train_loader = DataLoader(train_set, batch_size=cfg["batch_size"], sampler=train_sampler,
                               drop_last=cfg["drop_last"], **common)
     val_loader = None

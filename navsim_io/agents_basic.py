@@ -113,7 +113,7 @@ class PDMClosedAgent(_SensorlessAgent):
 
     def compute_trajectory(self, agent_input: AgentInput, scene: Scene | None = None) -> Trajectory:
         scene = self._scene_or_error(scene)
-        from navsim_io.pdm.cache_builder import build_world  # map + planner code only when this agent is used
+        from navsim_io.pdm.world_builder import build_world  # map + planner code only when this agent is used
 
         world = build_world(scene, with_reference=True, metric=self._metric)
         return reference_trajectory(world.ego_state[:3], world.reference_poses, world.reference_times_s,

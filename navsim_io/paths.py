@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -42,6 +42,10 @@ class DatasetPaths:
     @property
     def sensor_blobs(self) -> Path:
         return self.data_root / "sensor_blobs" / self.split
+
+    def for_split(self, data_split: str) -> "DatasetPaths":
+        """The same roots for another folder under navsim_logs/ and sensor_blobs/ (a split YAML's data_split)."""
+        return replace(self, split=data_split)
 
     @classmethod
     def resolve(cls, split: str, data_root=None, maps_root=None, exp_root=None, splits_dir=None,

@@ -9,8 +9,9 @@ from test_features import scene_loader, write_e2e_dataset
 
 from e2e.agents import AGENT_REGISTRY, EgoStatusMLPAgent, TransfuserAgent, build_agent
 from e2e.data import CacheOnlyDataset, build_feature_cache, collate
-from e2e.training import CHECKPOINT_FORMAT, save_checkpoint
+from e2e.checkpoints import CHECKPOINT_FORMAT, save_checkpoint
 from navsim_io.scene import SensorConfig, Trajectory
+from navsim_io.config import ConfigError
 
 # NAVSIM's TransfuserModel submodules (docs/data_format.md) and a sample of full parameter names.
 NAVSIM_TOP_LEVEL = {"_backbone", "_keyval_embedding", "_query_embedding", "_bev_downscale", "_status_encoding",
@@ -51,7 +52,7 @@ def test_registry_and_sensor_configs():
         build_agent("transfusr")
     with pytest.raises(ValueError, match="config is for agent 'ego_mlp'"):
         build_agent("transfuser", {"agent": "ego_mlp"})
-    with pytest.raises(KeyError, match="hidden_dim"):
+    with pytest.raises(ConfigError, match="ego_mlp config: unknown config key 'hidden_dim'"):
         build_agent("ego_mlp", {"hidden_dim": 3})
     with pytest.raises(ValueError, match="latent=false"):
         build_agent("ltf", {"latent": False})
@@ -160,7 +161,7 @@ def test_ego_mlp_trains_and_plans_without_sensors(fixture_paths, tmp_path):
 def test_config_files_build_their_agents():
     from pathlib import Path
 
-    from e2e.encoder import transfuser_config
+    from e2e.agents.transfuser.model import transfuser_config
     from navsim_io.config import load_config
 
     configs = Path(__file__).resolve().parents[1] / "configs"

@@ -3,7 +3,7 @@ import pytest
 
 from navsim_io.agents_basic import (Agent, ConstantVelocityAgent, HumanAgent, PDMClosedAgent, build_agent,
                                     reference_trajectory, register_agent)
-from navsim_io.pdm.cache_builder import LoaderSpec
+from navsim_io.dataset import LoaderSpec
 from navsim_io.scene import AgentInput, EgoStatus, TrajectorySampling
 from navsim_io.splits import read_split
 from tests.eval_world_fixtures import EGO_SPEED, write_straight_dataset

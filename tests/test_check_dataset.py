@@ -2,11 +2,9 @@
 
 import csv
 import enum
-import importlib.util
 import pickle
 import sys
 import types
-from pathlib import Path
 
 import pytest
 from io_fixtures import write_dataset
@@ -14,10 +12,7 @@ from io_fixtures import write_dataset
 from navsim_io.scene import SceneFilter
 from navsim_io.splits import write_split
 
-_TOOL = Path(__file__).parents[1] / "tools" / "check_dataset.py"
-_SPEC = importlib.util.spec_from_file_location("check_dataset", _TOOL)
-check_dataset = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(check_dataset)
+from tools import check_dataset
 
 
 @pytest.fixture()

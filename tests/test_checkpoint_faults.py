@@ -6,7 +6,6 @@ previous checkpoint as it was."""
 from __future__ import annotations
 
 import errno
-import importlib.util
 import os
 import pickle
 from pathlib import Path
@@ -16,10 +15,11 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from e2e.agents import EgoStatusMLPAgent, load_if_given
+from e2e.agents import EgoStatusMLPAgent, agent_from_checkpoint, load_if_given
+from e2e.checkpoints import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, load_checkpoint, load_weights,
+                             save_checkpoint)
 from e2e.experiment import Experiment
-from e2e.training import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, CheckpointError, agent_from_checkpoint, fit,
-                          load_checkpoint, load_weights, save_checkpoint)
+from e2e.training import fit
 
 REPO = Path(__file__).resolve().parents[1]
 MARKER_NAME = "code_ran.txt"  # what the malicious checkpoints would write, if any code from them ran
@@ -232,13 +232,13 @@ def test_damaged_last_pt_says_how_to_recover(tmp_path):
 
 
 def test_eval_cli_reports_a_bad_checkpoint_as_a_usage_error(tmp_path):
-    spec = importlib.util.spec_from_file_location("eval_navsim_ckpt_faults", REPO / "tools" / "eval_navsim.py")
-    cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cli)
+    from e2e.agent_factory import make_agent
+    from navsim_io.config import ConfigError
+
     bad = tmp_path / "bad.pt"
     bad.write_bytes(_good_bytes(tmp_path)[:-40])
-    with pytest.raises(cli.ConfigError, match="is truncated or not a torch checkpoint"):
-        cli.make_agent("ego_mlp", str(bad))
+    with pytest.raises(ConfigError, match="is truncated or not a torch checkpoint"):
+        make_agent("ego_mlp", str(bad))
 
 
 # ----------------------------------------------------------------------------------------- saving: disk full

@@ -4,8 +4,9 @@ import pytest
 import torch
 
 from e2e.agents import build_agent
-from e2e.demo_agent import DeMoE2EAgent, planning_errors
+from e2e.agents.demo.agent import DeMoE2EAgent, planning_errors
 from test_encoder import one_torch_thread  # noqa: F401 (autouse fixture)
+from navsim_io.config import ConfigError
 
 ENCODER = {"camera_width": 128, "camera_height": 32, "pixels_per_meter": 1.0, "backbone_channels": [8, 8, 16, 16],
            "backbone_stem_width": 8, "backbone_depths": [1, 1, 1, 1], "n_head": 2, "d_model": 32, "tf_d_ffn": 64,
@@ -80,7 +81,7 @@ def test_optimizer_skips_the_unused_transfuser_head_and_decays_only_matrices():
 
 
 def test_config_errors_name_the_key():
-    with pytest.raises(KeyError, match="'planer'"):
+    with pytest.raises(ConfigError, match="demo_e2e config: unknown config key 'planer'"):
         DeMoE2EAgent({**CONFIG, "planer": {}})
     with pytest.raises(ValueError, match="planner.d_model = 64 must equal encoder.d_model = 32"):
         DeMoE2EAgent({**CONFIG, "planner": {**PLANNER, "d_model": 64}})

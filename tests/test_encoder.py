@@ -9,8 +9,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from e2e.encoder import TRANSFUSER_DEFAULTS, SelfAttention, TransfuserEncoder, transfuser_config
-from e2e.losses import transfuser_loss
+from e2e.agents.transfuser.loss import transfuser_loss
+from e2e.agents.transfuser.model import TRANSFUSER_DEFAULTS, SelfAttention, TransfuserEncoder, transfuser_config
+from navsim_io.config import ConfigError
 
 # Narrow ResNets (one block per stage), small camera; LiDAR 64 x 64 (1 px/m) -> a 2 x 2 BEV token grid.
 TINY = {"camera_width": 128, "camera_height": 32, "pixels_per_meter": 1.0, "backbone_channels": [8, 8, 16, 16],
@@ -117,7 +118,7 @@ def test_pretrained_path_loads_a_local_timm_weights_file(tmp_path):
 
 
 def test_config_validation():
-    with pytest.raises(KeyError, match="unknown TransFuser config key 'camera_widht'"):
+    with pytest.raises(ConfigError, match="TransFuser config: unknown config key 'camera_widht'"):
         transfuser_config({"camera_widht": 512})
     with pytest.raises(ValueError, match="camera_width = 500 must be a multiple of 32"):
         transfuser_config({"camera_width": 500})

@@ -3,11 +3,14 @@ import json
 import numpy as np
 import pytest
 
+from navsim_io.dataset import LoaderSpec
 from navsim_io.logs import link_frames, make_frame
 from navsim_io.maps import get_map_api
 from navsim_io.pdm import cache_builder as cb
 from navsim_io.pdm import metric_cache as mc
 from navsim_io.pdm.metric_cache import MetricCache
+from navsim_io.pdm.route import correct_route, load_route_blocks
+from navsim_io.pdm.world_builder import agent_tracks, build_world, map_polygons
 from navsim_io.scene import Scene, SensorConfig
 from navsim_io.splits import read_split
 from tests.eval_world_fixtures import EGO_SPEED, LEAD_GAP_M, MAP_NAME, ORIGIN, SPEED_LIMIT, write_straight_dataset
@@ -19,7 +22,7 @@ def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("straight")
     frames = write_straight_dataset(root, bad_route_frame=5)
     data_split, scene_filter = read_split(root / "splits", "navtest")
-    spec = cb.LoaderSpec(root / "navsim_logs" / data_split, root / "sensor_blobs" / data_split, scene_filter,
+    spec = LoaderSpec(root / "navsim_logs" / data_split, root / "sensor_blobs" / data_split, scene_filter,
                          root / "maps")
     return root, frames, spec
 
@@ -28,7 +31,7 @@ def test_world_from_a_scene_matches_the_log_and_map(dataset):
     root, frames, spec = dataset
     loader = spec.open()
     token = frames[3]["token"]
-    world = cb.build_world(loader.get_scene_from_token(token))
+    world = build_world(loader.get_scene_from_token(token))
     ego_x = ORIGIN[0] - 40.0 + EGO_SPEED * 0.5 * 3
     np.testing.assert_allclose(world.ego_state, [ego_x, ORIGIN[1], 0, EGO_SPEED, 0, 0, 0, 0, 0, 0, 0])
     assert world.token == token and world.timestamp_us == frames[3]["timestamp"]
@@ -71,7 +74,7 @@ def test_boxes_and_velocities_are_rotated_into_the_global_frame(tmp_path):
                                  track_tokens=tracks))
     link_frames(frames)
     scene = Scene.from_scene_dict_list(frames, tmp_path, 4, 10, SensorConfig.build_no_sensors())
-    tracks = cb.agent_tracks(scene)
+    tracks = agent_tracks(scene)
     assert tracks.tokens == ["car", "cone", "ped"] and tracks.types == ["vehicle", "traffic_cone", "pedestrian"]
     k = 0  # the current frame, ego at (100, 203) facing +y
     np.testing.assert_allclose(tracks.boxes[k, 0], [98.0, 213.0, np.pi / 2 + 0.3, 4.0, 2.0, 1.5])
@@ -85,12 +88,12 @@ def test_route_correction_prepends_and_bridges_blocks(dataset):
     root, _, _ = dataset
     api = get_map_api(root / "maps", MAP_NAME)
     pose = np.array([ORIGIN[0] - 30.0, ORIGIN[1], 0.0])  # in lane 101 of roadblock 100
-    off_route = cb.correct_route(api, pose, cb.load_route_blocks(api, ["200"], "t"))
+    off_route = correct_route(api, pose, load_route_blocks(api, ["200"], "t"))
     assert [b.id for b in off_route] == ["100", "510", "200"]  # backward search from the route to the ego
-    gap = cb.correct_route(api, pose, cb.load_route_blocks(api, ["100", "200"], "t"))
+    gap = correct_route(api, pose, load_route_blocks(api, ["100", "200"], "t"))
     assert [b.id for b in gap] == ["100", "510", "200"]  # missing connector inserted
     with pytest.raises(ValueError, match="route roadblock id 999"):
-        cb.load_route_blocks(api, ["100", "999"], "t")
+        load_route_blocks(api, ["100", "999"], "t")
 
 
 def test_parallel_build_reuses_rebuilds_stale_and_records_failures(dataset, tmp_path, monkeypatch):
@@ -128,9 +131,10 @@ def test_parallel_build_reuses_rebuilds_stale_and_records_failures(dataset, tmp_
 def test_red_light_connectors_beyond_the_map_square_keep_their_polygon(dataset, monkeypatch):
     _, frames, spec = dataset
     scene = spec.open().get_scene_from_token(frames[3]["token"])
-    near_only = cb.map_polygons
-    monkeypatch.setattr(cb, "map_polygons", lambda api, state: [p for p in near_only(api, state) if p.id != "501"])
-    world = cb.build_world(scene, metric="v2")
+    near_only = map_polygons
+    monkeypatch.setattr("navsim_io.pdm.world_builder.map_polygons",
+                        lambda api, state: [p for p in near_only(api, state) if p.id != "501"])
+    world = build_world(scene, metric="v2")
     (light,) = [p for p in world.map_polygons if p.id == "501"]
     assert light.layer == "lane_connector" and light.polygon.area == pytest.approx(20.0 * 4.0, rel=1e-3)
     assert world.red_light_ids[0] == ["501"]

@@ -1,5 +1,5 @@
 import csv
-import importlib.util
+import importlib
 import json
 import shutil
 from pathlib import Path
@@ -11,10 +11,7 @@ SCENARIOS = REPO / "tests" / "data" / "scenarios"
 
 
 def _cli():
-    spec = importlib.util.spec_from_file_location("eval_navsim", REPO / "tools" / "eval_navsim.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module("tools.eval_navsim")
 
 
 def _json_lines(text):

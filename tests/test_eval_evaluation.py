@@ -8,6 +8,11 @@ import pytest
 from navsim_io.pdm import evaluation as ev
 from navsim_io.pdm import metric_cache as mc
 from navsim_io.pdm.metric_cache import MetricCache, save_world
+from navsim_io.pdm.rows import EvaluationError, failed_row, metric_columns
+from navsim_io.pdm.score_csv import RowLog, average_row
+from navsim_io.pdm.shards import merge_shards
+from navsim_io.pdm.summary import summary_table
+from navsim_io.pdm.two_frame import adjacent_frames
 from navsim_io.scene import AgentInput, EgoStatus, Trajectory, TrajectorySampling
 from tests.eval_world_fixtures import SAMPLING, straight_trajectory, straight_world
 
@@ -128,7 +133,7 @@ def test_bad_inputs_are_reported_per_token_and_excluded_from_the_average(tmp_pat
     for token, reason in expected_reasons.items():
         assert not rows[token]["valid"], token
         assert reason in rows[token]["error"], (token, rows[token]["error"])
-        assert all(math.isnan(rows[token][c]) for c in ev.metric_columns("v1.1")), token
+        assert all(math.isnan(rows[token][c]) for c in metric_columns("v1.1")), token
     assert "mode=cache force_cache=true" in rows["stale"]["error"]
     # NAVSIM averages with skipna: the 7 failures are excluded, not counted as 0.
     assert result.average["score"] == pytest.approx(0.5)
@@ -147,19 +152,19 @@ def test_bad_inputs_are_reported_per_token_and_excluded_from_the_average(tmp_pat
     stamp = json.loads(result.stamp_path.read_text())
     assert stamp["metric"] == "v1.1" and stamp["metric_cache_version"] == mc.cache_version()
     assert stamp["git_commit"] and "numpy" in stamp["packages"] and stamp["counts"]["failed"] == 7
-    summary = ev.summary_table({"scripted": result})
+    summary = summary_table({"scripted": result})
     assert "50.0" in summary and "failed [scripted] corrupt" in summary
 
 
 def test_average_row_skips_nan_like_pandas():
-    rows = [{"token": "a", "valid": True, **{c: 1.0 for c in ev.metric_columns("v1.1")}},
-            {"token": "b", "valid": True, **{c: 0.0 for c in ev.metric_columns("v1.1")}},
-            ev.failed_row("c", "v1.1", "boom")]
-    avg = ev.average_row(rows, "v1.1")
+    rows = [{"token": "a", "valid": True, **{c: 1.0 for c in metric_columns("v1.1")}},
+            {"token": "b", "valid": True, **{c: 0.0 for c in metric_columns("v1.1")}},
+            failed_row("c", "v1.1", "boom")]
+    avg = average_row(rows, "v1.1")
     assert avg["token"] == "average" and avg["valid"] is False and avg["score"] == 0.5
-    assert ev.average_row(rows[:2], "v1.1")["valid"] is True
-    assert math.isnan(ev.average_row(rows[2:], "v1.1")["score"])
-    assert ev.average_row([ev.failed_row("c", "v2", "boom")], "v2")["token"] == "average_all_frames"
+    assert average_row(rows[:2], "v1.1")["valid"] is True
+    assert math.isnan(average_row(rows[2:], "v1.1")["score"])
+    assert average_row([failed_row("c", "v2", "boom")], "v2")["token"] == "average_all_frames"
 
 
 def _five_tokens(tmp_path):
@@ -208,7 +213,7 @@ def test_retry_failed_and_refusal_to_mix_runs(tmp_path):
     assert again.calls == []  # failures are final unless asked
     retry = ScriptedAgent(outputs)
     assert not _run(tmp_path, retry, tokens, cache, retry_failed=True).failed and retry.calls == ["tok1"]
-    with pytest.raises(ev.EvaluationError, match="different run"):
+    with pytest.raises(EvaluationError, match="different run"):
         _run(tmp_path, ScriptedAgent(outputs), tokens, cache, metric="v2")
 
 
@@ -218,11 +223,11 @@ def test_shards_merge_to_the_unsharded_csv(tmp_path):
     whole = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="whole")
     shards = [_run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="sharded", shard=(i, 3)) for i in range(3)]
     assert sorted(t for s in shards for t in (r["token"] for r in s.rows)) == tokens
-    with pytest.raises(ev.EvaluationError, match="missing"):
+    with pytest.raises(EvaluationError, match="missing"):
         (tmp_path / "sharded" / "shard_2_of_3.json").rename(tmp_path / "moved.json")
-        ev.merge_shards(tmp_path / "sharded")
+        merge_shards(tmp_path / "sharded")
     (tmp_path / "moved.json").rename(tmp_path / "sharded" / "shard_2_of_3.json")
-    merged = ev.merge_shards(tmp_path / "sharded")
+    merged = merge_shards(tmp_path / "sharded")
     assert merged.csv_path.read_text() == whole.csv_path.read_text()
     assert merged.failures_path.read_text() == whole.failures_path.read_text()
     assert merged.counts["shards"] == 3 and merged.average == whole.average
@@ -277,7 +282,7 @@ def test_v2_pairs_consecutive_frames_and_injects_two_frame_comfort(tmp_path):
     tokens, outputs, cache = _two_frame_setup(tmp_path)
     result = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, metric="v2")
     rows = {r["token"]: r for r in result.rows}
-    assert ev.adjacent_frames(ev.RowLog(tmp_path / "out" / "pdm_score.rows.csv", "v2").read().values()) == \
+    assert adjacent_frames(RowLog(tmp_path / "out" / "pdm_score.rows.csv", "v2").read().values()) == \
         {"a1": "a0", "a2": "a1", "a5": "a4"}
     ec = {t: r["two_frame_extended_comfort"] for t, r in rows.items()}
     assert ec["a1"] == 1.0 and ec["a2"] == 0.0 and ec["a5"] == 1.0
@@ -287,7 +292,7 @@ def test_v2_pairs_consecutive_frames_and_injects_two_frame_comfort(tmp_path):
     _, brake = score_and_simulate(cache.load("a2"), outputs["a2"].poses[None], "v2")
     assert two_frame_extended_comfort(brake, cruise, 0.5)[0] == 0.0
     # scores: working CSV = single-frame /14 scores; final = (..14-weight sum.. + 2 EC) / 16 where paired
-    single = ev.RowLog(tmp_path / "out" / "pdm_score.rows.csv", "v2").read()
+    single = RowLog(tmp_path / "out" / "pdm_score.rows.csv", "v2").read()
     for token, row in rows.items():
         if not row["valid"]:
             continue
@@ -309,7 +314,7 @@ def test_v2_pairs_consecutive_frames_and_injects_two_frame_comfort(tmp_path):
     assert float(average["two_frame_extended_comfort"]) == pytest.approx(2 / 3)
     valid_scores = [r["score"] for r in rows.values() if r["valid"]]
     assert float(average["score"]) == pytest.approx(np.mean(valid_scores)) and average["valid"] == "False"
-    assert "EC" in ev.summary_table({"scripted": result})
+    assert "EC" in summary_table({"scripted": result})
 
 
 def test_v2_two_frame_comfort_survives_resume_and_shards(tmp_path):
@@ -325,5 +330,5 @@ def test_v2_two_frame_comfort_survives_resume_and_shards(tmp_path):
         shard = _run(tmp_path, ScriptedAgent(outputs), tokens, cache, out="sharded", shard=(i, 2), metric="v2",
                      workers=2 if i == 0 else 1)
         assert all(math.isnan(r["two_frame_extended_comfort"]) for r in shard.rows)
-    merged = ev.merge_shards(tmp_path / "sharded")
+    merged = merge_shards(tmp_path / "sharded")
     assert merged.csv_path.read_text() == whole.csv_path.read_text()

@@ -7,7 +7,7 @@ Each fault is a bad input with the exit code (or exception) and the message frag
 from __future__ import annotations
 
 import csv
-import importlib.util
+import importlib
 import json
 import shutil
 import subprocess
@@ -18,11 +18,14 @@ from pathlib import Path
 import pytest
 
 from navsim_io.config import ConfigError
+from navsim_io.dataset import LoaderSpec
 from navsim_io.logs import read_log, write_log
 from navsim_io.pdm import cache_builder as cb
 from navsim_io.pdm import evaluation as ev
 from navsim_io.pdm import metric_cache as mc
 from navsim_io.pdm.metric_cache import MetricCache, save_world
+from navsim_io.pdm.outputs import OutputLock, OutputLockedError, locks_held_by_others
+from navsim_io.pdm.shards import merge_shards
 from navsim_io.scene import SceneFilter
 from navsim_io.splits import read_split, write_split
 from tests.eval_world_fixtures import straight_trajectory, straight_world, write_straight_dataset
@@ -32,10 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _cli():
-    spec = importlib.util.spec_from_file_location("eval_navsim_faults", REPO / "tools" / "eval_navsim.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module("tools.eval_navsim")
 
 
 def _common(root: Path, *extra: str) -> list[str]:
@@ -90,7 +90,7 @@ def test_an_edited_log_rebuilds_its_entries_and_rescores_the_run(tmp_path, capsy
 def test_entries_record_their_source_and_a_stale_one_is_refused_on_load(tmp_path):
     frames = write_straight_dataset(tmp_path)
     data_split, scene_filter = read_split(tmp_path / "splits", "navtest")
-    spec = cb.LoaderSpec(tmp_path / "navsim_logs" / data_split, tmp_path / "sensor_blobs" / data_split,
+    spec = LoaderSpec(tmp_path / "navsim_logs" / data_split, tmp_path / "sensor_blobs" / data_split,
                          scene_filter, tmp_path / "maps")
     cache = MetricCache(tmp_path / "cache", rebuild_hint="python tools/eval_navsim.py mode=cache ...", metric="v1.1")
     cb.build_metric_cache(spec, cache, progress=False)
@@ -127,7 +127,7 @@ def _log_path_of(root: Path) -> Path:
 def test_each_log_and_map_is_hashed_once_per_build(tmp_path, monkeypatch):
     write_straight_dataset(tmp_path)
     data_split, scene_filter = read_split(tmp_path / "splits", "navtest")
-    spec = cb.LoaderSpec(tmp_path / "navsim_logs" / data_split, tmp_path / "sensor_blobs" / data_split,
+    spec = LoaderSpec(tmp_path / "navsim_logs" / data_split, tmp_path / "sensor_blobs" / data_split,
                          scene_filter, tmp_path / "maps")
     hashed = []
     real = mc.file_identity
@@ -186,7 +186,7 @@ def test_bad_option_values_are_usage_errors_naming_the_key(tmp_path, capsys, arg
 
 
 def test_open_split_refuses_a_non_positive_max_scenes_for_every_tool(tmp_path):
-    from navsim_io.pipeline import SPLIT_DEFAULTS, open_split, resolve_paths
+    from navsim_io.dataset import SPLIT_DEFAULTS, open_split, resolve_paths
 
     write_straight_dataset(tmp_path)
     cfg = {**SPLIT_DEFAULTS, "data_root": str(tmp_path), "max_scenes": -3}
@@ -252,7 +252,7 @@ def test_metric_v2_with_a_v1_1_metric_cache_is_refused_not_overwritten(tmp_path,
 def test_the_builder_refuses_a_cache_whose_info_names_the_other_metric(tmp_path):
     write_straight_dataset(tmp_path)
     data_split, scene_filter = read_split(tmp_path / "splits", "navtest")
-    spec = cb.LoaderSpec(tmp_path / "navsim_logs" / data_split, tmp_path / "sensor_blobs" / data_split,
+    spec = LoaderSpec(tmp_path / "navsim_logs" / data_split, tmp_path / "sensor_blobs" / data_split,
                          scene_filter, tmp_path / "maps")
     MetricCache(tmp_path / "cache").write_info({"metric": "v2"})  # an empty v2 cache folder
     with pytest.raises(mc.MetricCacheMetricError, match="cache_info.json says metric=v2"):
@@ -350,7 +350,7 @@ def test_a_second_evaluation_into_the_same_output_is_refused(tmp_path):
 
     agent = SecondRunMidway(outputs, second)
     result = ev.evaluate(agent, tokens, TokenScenes(agent), cache, out, progress=False)
-    assert isinstance(agent.error, ev.OutputLockedError)
+    assert isinstance(agent.error, OutputLockedError)
     assert str(out / ".pdm_score.lock") in str(agent.error) and "another thread" in str(agent.error)
     with open(out / "pdm_score.rows.csv", newline="") as fh:
         rows = [r[0] for r in csv.reader(fh)][1:]
@@ -402,18 +402,18 @@ def test_the_cli_refuses_an_output_another_process_writes(tmp_path, capsys, hold
 
 
 def test_stale_result_cleanup_never_deletes_files_another_run_writes(tmp_path, hold_lock):
-    from navsim_io.pipeline import drop_stale_results
+    from navsim_io.pdm.outputs import drop_stale_results
 
     run = tmp_path / "run"
     drop_stale_results(run, {"weights": "a"})
     (run / "shard_1_of_2.rows.csv").write_text("token\n")
     pid = hold_lock(run, "shard_1_of_2")
-    with pytest.raises(ev.OutputLockedError, match=f"pid {pid}"):
+    with pytest.raises(OutputLockedError, match=f"pid {pid}"):
         drop_stale_results(run, {"weights": "b"})
     assert (run / "shard_1_of_2.rows.csv").is_file()
-    with pytest.raises(ev.OutputLockedError, match="a shard is still being written"):
+    with pytest.raises(OutputLockedError, match="a shard is still being written"):
         (run / "shard_0_of_2.json").write_text(json.dumps({"finished": "x", "identity": {}}))
-        ev.merge_shards(run)
+        merge_shards(run)
 
 
 def test_a_lock_left_by_a_dead_run_is_taken_over_with_a_warning(tmp_path, capsys):
@@ -432,15 +432,15 @@ def test_a_lock_left_by_a_dead_run_is_taken_over_with_a_warning(tmp_path, capsys
 
 
 def test_lock_is_reentrant_in_its_thread_only(tmp_path):
-    lock = ev.OutputLock(tmp_path, "pdm_score")
+    lock = OutputLock(tmp_path, "pdm_score")
     with lock:
-        with ev.OutputLock(tmp_path, "pdm_score"):
-            assert ev.locks_held_by_others(tmp_path) == []
+        with OutputLock(tmp_path, "pdm_score"):
+            assert locks_held_by_others(tmp_path) == []
         assert (tmp_path / ".pdm_score.lock").exists()
         holder = json.loads((tmp_path / ".pdm_score.lock").read_text())
         assert holder["pid"] == __import__("os").getpid() and holder["host"]
         errors = []
-        thread = threading.Thread(target=lambda: errors.append(ev.locks_held_by_others(tmp_path)))
+        thread = threading.Thread(target=lambda: errors.append(locks_held_by_others(tmp_path)))
         thread.start()
         thread.join()
         assert len(errors[0]) == 1

@@ -15,10 +15,10 @@ import torch
 from io_fixtures import MAP_NAME, build_log_frames, camera_rig
 from test_maps import X0, Y0, build_fixture_layers
 
-from e2e.encoder import transfuser_config
-from e2e.features import (EgoStatusFeatureBuilder, TrajectoryTargetBuilder, TransfuserFeatureBuilder,
-                          TransfuserTargetBuilder, bev_semantic_map, coords_to_pixel, lidar_histogram,
-                          nearest_vehicle_boxes, stitch_cameras, status_vector)
+from e2e.agents.transfuser.features import (TransfuserFeatureBuilder, TransfuserTargetBuilder, bev_semantic_map,
+                                            coords_to_pixel, lidar_histogram, nearest_vehicle_boxes)
+from e2e.agents.transfuser.model import transfuser_config
+from e2e.features import EgoStatusFeatureBuilder, TrajectoryTargetBuilder, stitch_cameras, status_vector
 from navsim_io.logs import write_log
 from navsim_io.maps import get_map_api
 from navsim_io.maps.writer import write_maps_root

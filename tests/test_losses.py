@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 from test_encoder import one_torch_thread  # noqa: F401 (autouse fixture)
 
-from e2e.encoder import transfuser_config
-from e2e.losses import (_stable_bce_cost, agent_detection_loss, hungarian_match, latent_valid_mask,
-                        transfuser_loss)
+from e2e.agents.transfuser.loss import (_stable_bce_cost, agent_detection_loss, hungarian_match, latent_valid_mask,
+                                        transfuser_loss)
+from e2e.agents.transfuser.model import transfuser_config
 
 
 def test_stable_bce_cost_equals_bce_with_logits_even_for_huge_logits():

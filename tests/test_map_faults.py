@@ -11,7 +11,7 @@ the full map does.
 from __future__ import annotations
 
 import csv
-import importlib.util
+import importlib
 import pickle
 import sqlite3
 from pathlib import Path
@@ -289,14 +289,8 @@ def test_correct_lonlat_layer_still_reads(tmp_path):
 
 # ----------------------------------------------------------------------------------------------- check_dataset
 
-_TOOL = Path(__file__).parents[1] / "tools" / "check_dataset.py"
-
-
 def _check_dataset_module():
-    spec = importlib.util.spec_from_file_location("check_dataset_for_map_faults", _TOOL)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module("tools.check_dataset")
 
 
 @pytest.mark.parametrize("corruption, fragments", [

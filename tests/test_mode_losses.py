@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from e2e.mode_losses import nearest_mode, planner_loss, winner_take_all_loss
+from e2e.agents.demo.losses import nearest_mode, planner_loss, winner_take_all_loss
 
 
 def _line(dy=0.0, scale=1.0, heading=0.0):

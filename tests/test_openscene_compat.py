@@ -10,7 +10,6 @@ give the right numbers.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pickle
 import sqlite3
@@ -25,19 +24,18 @@ import pytest
 import shapely
 from shapely.geometry import LineString, MultiPolygon, box
 
+from navsim_io.dataset import LoaderSpec
 from navsim_io.logs import read_log
 from navsim_io.maps import MapFormatError, SemanticMapLayer, get_map_api
-from navsim_io.pdm.cache_builder import LoaderSpec, build_metric_cache, build_world
+from navsim_io.pdm.cache_builder import build_metric_cache
 from navsim_io.pdm.metric_cache import MetricCache
 from navsim_io.pdm.scorer import score_proposals
+from navsim_io.pdm.world_builder import build_world
 from navsim_io.scene import SceneFilter, SceneLoader, SensorConfig
 from navsim_io.sensors import read_pcd
 from navsim_io.splits import read_split
 
-_TOOL = Path(__file__).parents[1] / "tools" / "check_dataset.py"
-_SPEC = importlib.util.spec_from_file_location("check_dataset_compat", _TOOL)
-check_dataset_tool = importlib.util.module_from_spec(_SPEC)
-_SPEC.loader.exec_module(check_dataset_tool)
+from tools import check_dataset as check_dataset_tool
 
 LOCATION = "us-nv-las-vegas-strip"
 UTM = 32611

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from navsim_io.pdm.comfort import extended_comfort_features, two_frame_extended_comfort
-from navsim_io.pdm.scorer import extended_score, score_and_simulate, score_proposals
+from navsim_io.pdm.score_parts import extended_score
+from navsim_io.pdm.scorer import score_and_simulate, score_proposals
 from navsim_io.pdm.world import STATE_AX, STATE_HEADING
 from tests.eval_world_fixtures import straight_poses, straight_world
 

@@ -1,9 +1,9 @@
-"""The commands' shared plumbing (navsim_io.pipeline), the agent registry as the tools use it, dataset-keyed metric
+"""The commands' shared plumbing (navsim_io.dataset), the agent registry as the tools use it, dataset-keyed metric
 caches, checkpoints scored without an agent config, and AbstractAgent.predict (tiny sizes)."""
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import json
 import subprocess
 import sys
@@ -16,11 +16,13 @@ from test_demo_agent import CONFIG as DEMO_TINY  # tiny encoder + planner sizes
 from test_encoder import one_torch_thread  # noqa: F401 (autouse fixture)
 
 from e2e.agents import EgoStatusMLPAgent, agent_section, build_agent
-from e2e.training import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint
+from e2e.checkpoints import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint
 from navsim_io.paths import DatasetPaths
 from navsim_io.pdm.metric_cache import MetricCache, MetricCacheDatasetError, load_world, save_world
-from navsim_io.pipeline import (cache_root, dataset_id, drop_stale_results, feature_cache_root,
-                                merged_sensor_config)
+from e2e.data import feature_cache_root
+from navsim_io.dataset import dataset_id, merged_sensor_config
+from navsim_io.pdm.cache_builder import cache_root
+from navsim_io.pdm.outputs import drop_stale_results
 from navsim_io.scene import SensorConfig
 from tests.eval_world_fixtures import straight_world, write_straight_dataset
 
@@ -28,10 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _eval_cli():
-    spec = importlib.util.spec_from_file_location("eval_navsim_under_test", REPO / "tools" / "eval_navsim.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module("tools.eval_navsim")
 
 
 def _python(code: str) -> str:
@@ -50,31 +49,28 @@ def _checkpoint(path: Path, agent) -> Path:
 # --------------------------------------------------------------------------------------------------- registry
 
 
-def test_registry_finds_demo_e2e_without_importing_its_module_first():
+def test_importing_the_registry_registers_every_model_where_it_is_defined():
     out = _python(
-        "import sys\n"
         "from e2e.agents import AGENT_REGISTRY, build_agent\n"
-        "assert 'e2e.demo_agent' not in sys.modules\n"
         "try:\n"
         "    build_agent('demo_e2e', {'planer': {}})\n"
-        "except KeyError as exc:\n"
-        "    print(exc.args[0])\n"
+        "except ValueError as exc:\n"
+        "    print(exc)\n"
         "print(sorted(AGENT_REGISTRY))\n")
-    assert "unknown demo_e2e config key(s) ['planer']" in out  # it reached the DeMo agent's own config check
+    assert "demo_e2e config: unknown config key 'planer'" in out  # it reached the DeMo agent's own config check
     assert "['demo_e2e', 'ego_mlp', 'ltf', 'transfuser']" in out
 
 
 def test_tools_share_the_pipeline_module_not_each_other():
     out = _python(
-        "import importlib.util, sys\n"
-        "spec = importlib.util.spec_from_file_location('train_e2e', 'tools/train_e2e.py')\n"
-        "spec.loader.exec_module(importlib.util.module_from_spec(spec))\n"
-        "print('eval_navsim' in sys.modules, 'navsim_io.pipeline' in sys.modules)\n")
+        "import sys\n"
+        "import tools.train_e2e\n"
+        "print('tools.eval_navsim' in sys.modules, 'navsim_io.dataset' in sys.modules)\n")
     assert out.split() == ["False", "True"]
 
 
 def test_pipeline_is_torch_free():
-    assert _python("import sys, navsim_io.pipeline\nprint('torch' in sys.modules)\n").strip() == "False"
+    assert _python("import sys, navsim_io.dataset\nprint('torch' in sys.modules)\n").strip() == "False"
 
 
 def test_agent_section_of_an_agent_yaml_and_of_a_saved_config():
@@ -144,7 +140,8 @@ def test_checkpoint_alone_scores_the_checkpoints_agent_and_a_weights_only_file_a
 
 
 def test_make_agent_from_checkpoint_or_from_a_training_config(tmp_path):
-    cli = _eval_cli()
+    from e2e import agent_factory as cli
+
     torch.manual_seed(0)
     demo = build_agent("demo_e2e", DEMO_TINY)
     ckpt = _checkpoint(tmp_path / "demo.pt", demo)

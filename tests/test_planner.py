@@ -5,9 +5,10 @@ import math
 import pytest
 import torch
 
-from e2e.mode_losses import planner_loss
-from e2e.planner import DeMoPlanner
+from e2e.agents.demo.losses import planner_loss
+from e2e.agents.demo.planner import DeMoPlanner
 from test_encoder import one_torch_thread  # noqa: F401 (autouse fixture)
+from navsim_io.config import ConfigError
 
 TINY = {"d_model": 32, "num_modes": 4, "num_poses": 8, "num_heads": 4, "ffn_dim": 64, "dropout": 0.0,
         "state_cross_layers": 1, "state_mamba_layers": 1, "mode_cross_layers": 1, "mode_self_layers": 1,
@@ -82,7 +83,7 @@ def test_dense_bev_is_read_around_the_waypoints():
 
 
 def test_config_and_input_errors_name_the_problem():
-    with pytest.raises(ValueError, match="unknown planner config key.*'num_mode'"):
+    with pytest.raises(ConfigError, match="planner config: unknown config key 'num_mode'"):
         DeMoPlanner({"num_mode": 3})
     planner = DeMoPlanner(TINY)
     bad = encoder_out(2)

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from navsim_io.config import ConfigError
-from navsim_io.pipeline import SPLIT_DEFAULTS, ensure_synthetic_dataset, resolve_paths
+from navsim_io.dataset import SPLIT_DEFAULTS, ensure_synthetic_dataset, resolve_paths
 from navsim_io.splits import read_split
 from navsim_io.synthetic import dataset_info, generate_dataset, get_preset, presets, writer
 from navsim_io.synthetic.lidar import LidarSpec

@@ -12,20 +12,11 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from e2e.agents import agent_from_checkpoint, register_agent
+from e2e.checkpoints import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from e2e.experiment import Experiment, run_metadata
-from e2e.agents import register_agent
-from e2e.training import (
-    TRAIN_DEFAULTS,
-    CheckpointError,
-    agent_from_checkpoint,
-    amp_dtype,
-    fit,
-    load_checkpoint,
-    load_weights,
-    resolve_device,
-    save_checkpoint,
-    train_config,
-)
+from e2e.runtime import amp_dtype, resolve_device
+from e2e.training import TRAIN_DEFAULTS, fit, train_config
 from navsim_io.config import ConfigError, load_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -276,11 +267,8 @@ def test_experiment_name_through_a_symlink_out_of_exp_root_is_refused(tmp_path):
 
 
 def test_train_e2e_refuses_an_escaping_name_before_writing_anything(tmp_path, capsys):
-    import importlib.util
+    from tools import train_e2e as tool
 
-    spec = importlib.util.spec_from_file_location("train_e2e_names", REPO / "tools" / "train_e2e.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
     root = tmp_path / "a" / "b" / "exp"
     assert tool.main(["name=../../escaped", f"exp_root={root}"]) == 2
     err = capsys.readouterr().err

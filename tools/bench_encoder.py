@@ -22,14 +22,15 @@ from pathlib import Path
 
 import torch
 
+from demo_cli import run_command
 from e2e.agents import build_agent
 from e2e.data import CacheOnlyDataset, build_feature_cache, collate
+from e2e.summary import dummy_features
 from navsim_io.config import load_config, parse_tool_args
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 from test_features import scene_loader, write_e2e_dataset  # noqa: E402  (the tests' dataset, so both measure the same)
-from model_summary import dummy_features  # noqa: E402  (tools/ is on sys.path when run as a script)
 
 DEFAULTS = {"threads": 1, "runs": 3, "paper_batch": 2, "cpu_batch": 8, "steps": 3, "width": 480, "height": 270,
             "points": 30000, "frames": 40, "workers": 2, "out": None}
@@ -104,7 +105,11 @@ def bench_data(config: dict, options: dict, root: Path, train_samples_per_s: flo
           f"config's training throughput")
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
+    return run_command(lambda: run(argv), on_interrupt="rerun the same command")
+
+
+def run(argv) -> int:
     options = parse_tool_args(argv, DEFAULTS, __doc__)
     torch.set_num_threads(int(options["threads"]))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
@@ -117,7 +122,8 @@ def main(argv=None) -> None:
     else:
         with tempfile.TemporaryDirectory() as tmp:
             bench_data(cpu, options, Path(tmp), small["samples_per_s"])
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    raise SystemExit(main(sys.argv[1:]))

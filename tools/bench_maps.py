@@ -20,6 +20,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, box
 
+from demo_cli import run_command
 from navsim_io.config import parse_tool_args
 from navsim_io.maps import SemanticMapLayer, get_map_api
 from navsim_io.maps.writer import write_maps_root
@@ -150,7 +151,11 @@ def run(options: dict, root: Path) -> dict:
     }
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
+    return run_command(lambda: print_results(argv), on_interrupt="rerun the same command")
+
+
+def print_results(argv) -> int:
     options = parse_tool_args(argv, DEFAULTS, __doc__)
     if options["out"]:
         results = run(options, Path(options["out"]))
@@ -159,7 +164,8 @@ def main(argv=None) -> None:
             results = run(options, Path(folder))
     for key, value in results.items():
         print(f"{key:>28}: {value:.3f}" if isinstance(value, float) else f"{key:>28}: {value}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

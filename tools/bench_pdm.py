@@ -22,13 +22,14 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # b
     os.environ.setdefault(_var, "1")
 
 import statistics  # noqa: E402
-import sys  # noqa: E402
+
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from demo_cli import run_command
 from navsim_io.config import ConfigError, parse_tool_args  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -138,20 +139,18 @@ def bench_build(cfg: dict, metric: str) -> dict:
     """Scenes per second of the metric-cache build (one worker) on the first `build_scenes` scenes of the split."""
     from dataclasses import replace
 
+    from navsim_io.dataset import LoaderSpec, ensure_synthetic_dataset
     from navsim_io.paths import DatasetPaths
-    from navsim_io.pdm.cache_builder import LoaderSpec, build_metric_cache
+    from navsim_io.pdm.cache_builder import build_metric_cache
     from navsim_io.pdm.metric_cache import MetricCache
     from navsim_io.splits import read_split
 
     paths = DatasetPaths.resolve(cfg["split"], data_root=cfg["data_root"], maps_root=cfg["maps_root"],
                                  splits_dir=cfg["splits_dir"])
     if paths.uses_default_data:
-        from navsim_io.pipeline import ensure_synthetic_dataset
-
         ensure_synthetic_dataset(paths.data_root)
     data_split, scene_filter = read_split(paths.splits_dir, cfg["split"])
-    spec = LoaderSpec(paths.data_root / "navsim_logs" / data_split, paths.data_root / "sensor_blobs" / data_split,
-                      replace(scene_filter, max_scenes=int(cfg["build_scenes"])), paths.maps_root)
+    spec = LoaderSpec.of(paths.for_split(data_split), replace(scene_filter, max_scenes=int(cfg["build_scenes"])))
     with tempfile.TemporaryDirectory() as tmp:
         t0 = clock()
         report = build_metric_cache(spec, MetricCache(tmp, metric=metric), workers=1, progress=False)
@@ -172,15 +171,14 @@ def _versus(metric: str, what: str, ours_ms: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        cfg = parse_tool_args(argv, DEFAULTS, __doc__)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(lambda: run(argv), on_interrupt="rerun the same command")
+
+
+def run(argv: list[str] | None) -> int:
+    cfg = parse_tool_args(argv, DEFAULTS, __doc__)
     global clock
     if cfg["clock"] not in CLOCKS or cfg["metric"] not in ("v1.1", "v2", "both"):
-        print(f"error: clock must be one of {sorted(CLOCKS)} and metric v1.1, v2 or both", file=sys.stderr)
-        return 2
+        raise ConfigError(f"clock must be one of {sorted(CLOCKS)} and metric v1.1, v2 or both")
     clock = CLOCKS[cfg["clock"]]
     metrics = ("v1.1", "v2") if cfg["metric"] == "both" else (cfg["metric"],)
     for metric in metrics:

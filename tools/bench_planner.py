@@ -25,9 +25,10 @@ from pathlib import Path
 
 import torch
 
-from e2e.demo_agent import DeMoE2EAgent
+from demo_cli import run_command
+from e2e.agents.demo import DeMoE2EAgent
 from e2e.layers.mamba import selective_scan
-from navsim_io.config import ConfigError, parse_tool_args, read_yaml
+from navsim_io.config import parse_tool_args, read_yaml
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULTS = {
@@ -161,11 +162,11 @@ def train_step_seconds(agent: DeMoE2EAgent, batch: int, steps: int, device: torc
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        cfg = parse_tool_args(argv, DEFAULTS, __doc__)
-    except ConfigError as exc:
-        print(f"bench_planner: {exc}", file=sys.stderr)
-        return 2
+    return run_command(lambda: run(argv), on_interrupt="rerun the same command")
+
+
+def run(argv: list[str] | None) -> int:
+    cfg = parse_tool_args(argv, DEFAULTS, __doc__)
     if cfg["threads"]:
         torch.set_num_threads(int(cfg["threads"]))
     device = torch.device(cfg["device"])

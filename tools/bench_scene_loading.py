@@ -17,7 +17,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from demo_cli import run_command
 from navsim_io.config import parse_tool_args
+from navsim_io.paths import DatasetPaths
 from navsim_io.scene import SceneFilter, SceneLoader, SensorConfig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
@@ -51,7 +53,8 @@ def run(options: dict, root: Path) -> dict:
                   channels=("CAM_F0", "CAM_L0", "CAM_R0"))
     written = time.perf_counter() - start
     scene_filter = SceneFilter(frame_interval=options["frame_interval"])
-    logs, blobs = root / "navsim_logs" / "bench", root / "sensor_blobs" / "bench"
+    bench = DatasetPaths.resolve("bench", data_root=root, env={})
+    logs, blobs = bench.navsim_logs, bench.sensor_blobs
     start = time.perf_counter()
     plain = SceneLoader(logs, blobs, scene_filter)
     index_time = time.perf_counter() - start
@@ -66,7 +69,11 @@ def run(options: dict, root: Path) -> dict:
     }
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> int:
+    return run_command(lambda: print_results(argv), on_interrupt="rerun the same command")
+
+
+def print_results(argv: list[str] | None) -> int:
     options = parse_tool_args(argv, DEFAULTS, __doc__)
     if options["out"]:
         result = run(options, Path(options["out"]))
@@ -81,7 +88,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"get_scene_from_token       3 cams + LiDAR  : {result['scene_3cams_lidar']:8.1f} scenes/s (target >= 20)")
     print(f"get_agent_input_from_token 3 cams + LiDAR  : {result['agent_input_3cams_lidar']:8.1f} scenes/s")
     print(f"(median of {options['runs']} runs without sensors, {max(1, options['runs'] // 2)} with; one process)")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -13,9 +13,9 @@ import sys
 import time
 from pathlib import Path
 
+from demo_cli import run_command
 from navsim_io.config import parse_tool_args
 from navsim_io.paths import default_synthetic_root
-from navsim_io.pipeline import run_command
 from navsim_io.synthetic import generate_dataset
 from navsim_io.synthetic.presets import tool_preset
 

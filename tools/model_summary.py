@@ -16,9 +16,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from demo_cli import run_command
 from e2e.summary import format_summary, resolved_agent_config, summarize
 from navsim_io.config import ConfigError, parse_tool_args, read_yaml
-from navsim_io.pipeline import run_command
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = REPO / "configs" / "transfuser.yaml"

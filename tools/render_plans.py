@@ -16,12 +16,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from demo_cli import run_command
 from e2e.render import render_report, select_best_worst
-from e2e.training import agent_from_checkpoint
+from e2e.agents import agent_from_checkpoint
 from navsim_io.agents_basic import build_agent as build_basic_agent
 from navsim_io.config import ConfigError, dump_config, parse_tool_args
-from navsim_io.pdm.evaluation import read_score_csv
-from navsim_io.pipeline import merged_sensor_config, open_split, resolve_paths, run_command
+from navsim_io.dataset import merged_sensor_config, open_split, resolve_paths
+from navsim_io.pdm.score_csv import read_score_csv
 from navsim_io.scene import SensorConfig
 from navsim_io.splits import read_split
 

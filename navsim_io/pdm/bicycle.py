@@ -7,7 +7,7 @@ import math
 import numpy as np
 from numba import njit
 
-from navsim_io.pdm.ego import WHEEL_BASE
+from navsim_io.vehicle import WHEEL_BASE
 
 MAX_STEERING_ANGLE = math.pi / 3.0
 ACCEL_TIME_CONSTANT = 0.2

@@ -1,11 +1,5 @@
-"""Scene + map -> PDMWorld, and the parallel, resumable build of a split's metric cache.
-
-This is NAVSIM's `MetricCacheProcessor` (docs/pdm_score.md): the ego state and the ground-truth boxes of frames
-current .. current+10 at their nominal 2 Hz times (the scorer derives the 10 Hz occupancy of each metric version
-from them), PDM-Closed's drivable-area map (roadblocks, their lanes, roadblock connectors' lane connectors,
-intersections, carparks within the 200 m square around the ego centre), the route as PDM-Closed corrects it, the
-centerline found by Dijkstra over the corrected route's lanes, the starting lane's speed limit, the red on-route
-lane connectors per frame, the logged ego history and future (v2), and PDM-Closed's 5 s reference trajectory.
+"""The parallel, resumable build of a split's metric cache (one `navsim_io.pdm.world_builder` world per scene),
+and where a split's cache lives (`cache_root`, `prepare_cache`).
 
 The build runs one task per (log, chunk of tokens) in a process pool (each worker opens only that log), shows a
 progress bar, skips entries already cached with the current version, writes each file atomically (so an
@@ -20,156 +14,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
-from navsim_io.geometry import relative_to_absolute_points, rotate_vectors, wrap_angle
-from navsim_io.maps.layers import SemanticMapLayer
-from navsim_io.pdm.ego import REAR_AXLE_TO_CENTER
-from navsim_io.pdm.evaluation import process_pool_context
-from navsim_io.pdm.metric_cache import MetricCache, save_world
-from navsim_io.pdm.route import correct_route, dijkstra_centerline, load_route_blocks, starting_lane
-from navsim_io.pdm.world import AGENT_TYPES, OBJECT_TYPES, STATE_SIZE, AgentTracks, MapPolygon, PDMWorld
-from navsim_io.scene import Scene, SceneFilter, SceneLoader, SensorConfig
-
-MAP_RADIUS_M = 100.0  # PDMDrivableMap.from_simulation: a 200 m square around the ego centre
-OBSERVATION_FRAMES = 11  # 2 Hz frames current .. current + 10 (5 s, the v1.1 horizon; v2 uses the first 9)
-HUMAN_POSES = 8  # v2 human filter: the logged 4 s future at 0.5 s
-L = SemanticMapLayer
-
-
-# ------------------------------------------------------------------------------------------------ scene -> world
-
-
-def ego_state_vector(ego_status) -> np.ndarray:
-    """NAVSIM's 11-entry state at a frame: global rear-axle pose, body-frame velocity and acceleration, rest 0."""
-    state = np.zeros(STATE_SIZE)
-    state[0:3] = np.asarray(ego_status.ego_pose, dtype=np.float64)
-    state[3:5] = np.asarray(ego_status.ego_velocity, dtype=np.float64)
-    state[5:7] = np.asarray(ego_status.ego_acceleration, dtype=np.float64)
-    return state
-
-
-def agent_tracks(scene: Scene, num_frames: int = OBSERVATION_FRAMES) -> AgentTracks:
-    """GT boxes of frames current .. current + num_frames - 1 (as many as the scene has) in the global frame."""
-    start = scene.scene_metadata.num_history_frames - 1
-    frames = scene.frames[start: start + num_frames]
-    token_index: dict[str, int] = {}
-    types: list[str] = []
-    per_frame = []
-    for frame in frames:
-        anns = frame.annotations
-        if anns is None:
-            raise ValueError(f"token {frame.token}: frame has no annotations ('anns'); it cannot be scored")
-        for name, track in zip(anns.names, anns.track_tokens):
-            if str(name) not in OBJECT_TYPES:
-                raise ValueError(f"token {frame.token}: annotation of track {track} has unknown category "
-                                 f"{name!r} (field anns.gt_names; expected one of {OBJECT_TYPES})")
-            if track not in token_index:
-                token_index[track] = len(token_index)
-                types.append(str(name))
-        per_frame.append(anns)
-    k, n = len(frames), len(token_index)
-    boxes, velocities, present = np.zeros((k, n, 6)), np.zeros((k, n, 2)), np.zeros((k, n), dtype=bool)
-    for i, (frame, anns) in enumerate(zip(frames, per_frame)):
-        if not len(anns.track_tokens):
-            continue
-        pose = np.asarray(frame.ego_status.ego_pose, dtype=np.float64)
-        cols = np.array([token_index[t] for t in anns.track_tokens])
-        local = np.asarray(anns.boxes, dtype=np.float64)
-        boxes[i, cols, 0:2] = relative_to_absolute_points(pose, local[:, 0:2])
-        boxes[i, cols, 2] = wrap_angle(local[:, 6] + pose[2])
-        boxes[i, cols, 3:6] = local[:, 3:6]
-        moving = np.array([types[c] in AGENT_TYPES for c in cols])  # static objects carry no velocity
-        vel = rotate_vectors(np.asarray(anns.velocity_3d, dtype=np.float64)[:, 0:2], pose[2])
-        velocities[i, cols] = np.where(moving[:, None], vel, 0.0)
-        present[i, cols] = True
-    return AgentTracks(list(token_index), types, boxes, velocities, present)
-
-
-def map_polygons(map_api, ego_state: np.ndarray, radius: float = MAP_RADIUS_M) -> list[MapPolygon]:
-    """PDM-Closed's drivable-area map around the ego box centre, as MapPolygons."""
-    centre = ego_state[:2] + REAR_AXLE_TO_CENTER * np.array([np.cos(ego_state[2]), np.sin(ego_state[2])])
-    return [MapPolygon(entry.id, entry.layer.name.lower(), entry.polygon)
-            for entry in map_api.get_drivable_area_map(centre, radius)]
-
-
-def red_light_ids(scene: Scene, route_lane_ids: set[str], num_frames: int = OBSERVATION_FRAMES) -> list[list[str]]:
-    """Per 2 Hz frame from the current one, the RED lane connectors of the (uncorrected) route's lanes."""
-    start = scene.scene_metadata.num_history_frames - 1
-    return [[str(int(cid)) for cid, is_red in frame.traffic_lights if is_red and str(int(cid)) in route_lane_ids]
-            for frame in scene.frames[start: start + num_frames]]
-
-
-def build_world(scene: Scene, with_reference: bool = True, map_api=None, metric: str = "v1.1") -> PDMWorld:
-    """The metric-cache entry of one scene (see the module docstring); the reference is `metric`'s PDM-Closed."""
-    meta = scene.scene_metadata
-    current = scene.frames[meta.num_history_frames - 1]
-    token = meta.initial_token
-    map_api = scene.map_api if map_api is None else map_api
-    state = ego_state_vector(current.ego_status)
-    given_blocks = load_route_blocks(map_api, current.roadblock_ids, token)
-    if not given_blocks:
-        raise ValueError(f"token {token}: current frame has no route (field roadblock_ids is empty)")
-    uncorrected_lanes = {lane.id for b in given_blocks for lane in b.interior_edges}
-    blocks = correct_route(map_api, state, given_blocks)
-    route_lanes = [lane for b in blocks for lane in b.interior_edges]
-    lane_ids = {lane.id for lane in route_lanes}
-    start = starting_lane(route_lanes, state)
-    if start is None:
-        raise ValueError(f"token {token}: the corrected route has no lanes")
-    centerline = np.concatenate([lane.baseline_path for lane in dijkstra_centerline(start, blocks, lane_ids)])
-    history = scene.frames[: meta.num_history_frames - 1]
-    future_available = len(scene.frames) - meta.num_history_frames
-    red = red_light_ids(scene, uncorrected_lanes)
-    polygons = map_polygons(map_api, state)
-    # NAVSIM takes a red light's polygon from the route's lane connector wherever it is; a connector beyond the
-    # 200 m square is out of reach in 5 s, but the world must still hold its polygon.
-    known = {p.id for p in polygons}
-    for connector_id in sorted({i for ids in red for i in ids} - known):
-        polygons.append(MapPolygon(connector_id, "lane_connector",
-                                   map_api.get_map_object(connector_id, L.LANE_CONNECTOR).polygon))
-    world = PDMWorld(
-        token=token,
-        ego_state=state,
-        timestamp_us=int(current.timestamp),
-        agents=agent_tracks(scene),
-        map_polygons=polygons,
-        centerline=centerline,
-        route_lane_ids=[lane.id for lane in route_lanes],
-        speed_limit_mps=start.speed_limit_mps,
-        red_light_ids=red,
-        human_poses=scene.get_future_trajectory(HUMAN_POSES).poses if future_available >= HUMAN_POSES else None,
-        human_interval_s=0.5,
-        history_times_s=-0.5 * np.arange(len(history), 0, -1) if history else None,
-        history_states=np.stack([ego_state_vector(f.ego_status) for f in history]) if history else None,
-    )
-    if with_reference:
-        from navsim_io.pdm.closed_planner import plan
-
-        poses, times = plan(world, metric)
-        world.reference_poses, world.reference_times_s = np.asarray(poses), np.asarray(times)
-    return world
-
-
-# ------------------------------------------------------------------------------------------------ the build
-
-
-@dataclass(frozen=True)
-class LoaderSpec:
-    """How to open a split's SceneLoader, picklable so each worker process opens its own (one log at a time)."""
-
-    data_path: Path
-    sensor_blobs_path: Path
-    scene_filter: SceneFilter
-    maps_root: Path | None = None
-
-    def open(self, sensor_config: SensorConfig | None = None, log_names: list[str] | None = None) -> SceneLoader:
-        scene_filter = self.scene_filter
-        if log_names is not None:
-            from dataclasses import replace
-
-            scene_filter = replace(scene_filter, log_names=log_names, max_scenes=None)
-        return SceneLoader(self.data_path, self.sensor_blobs_path, scene_filter, sensor_config, self.maps_root)
+from navsim_io.config import ConfigError, check_int
+from navsim_io.dataset import LoaderSpec, dataset_id
+from navsim_io.parallel import pool_context
+from navsim_io.paths import DatasetPaths
+from navsim_io.pdm.metric_cache import MetricCache, MetricCacheMetricError, save_world
+from navsim_io.pdm.world_builder import build_world
+from navsim_io.scene import SceneLoader
 
 
 @dataclass
@@ -253,7 +104,7 @@ def _build_chunk(spec: LoaderSpec, cache_root: str, metric: str, dataset: str | 
 
 def _refuse_other_metric(cache: MetricCache, metric: str, other: list[str]) -> None:
     """A build for `metric` into a cache of the other metric version: refused, never a silent overwrite."""
-    from navsim_io.pdm.metric_cache import MetricCacheMetricError, read_meta
+    from navsim_io.pdm.metric_cache import read_meta
 
     info_metric = cache.info().get("metric")
     if not other and info_metric in (None, metric):
@@ -308,7 +159,7 @@ def build_metric_cache(spec: LoaderSpec, cache: MetricCache, tokens: list[str] |
     args = [(spec, str(cache.root), metric, cache.dataset, log, chunk, cache.sources[log]) for log, chunk in chunks]
     try:
         if workers > 1 and len(args) > 1:
-            with ProcessPoolExecutor(workers, mp_context=process_pool_context()) as pool:
+            with ProcessPoolExecutor(workers, mp_context=pool_context()) as pool:
                 futures = [pool.submit(_build_chunk, *a) for a in args]
                 for future in as_completed(futures):
                     _record(report, future.result(), bar)
@@ -336,3 +187,33 @@ def _record(report: BuildReport, results: list[tuple[str, str]], bar) -> None:
         else:
             report.built += 1
     bar.update(len(results))
+
+
+def cache_root(cfg: dict, paths: DatasetPaths) -> Path:
+    """`metric_cache=` if given, else one folder per dataset, split and metric (PDM-Closed differs per metric)."""
+    if cfg["metric_cache"]:
+        return Path(cfg["metric_cache"])
+    return paths.exp_root / "metric_cache" / dataset_id(paths.data_root) / f"{cfg['split']}_{cfg['metric']}"
+
+
+def rebuild_command(cfg: dict, root: Path) -> str:
+    """The command that rebuilds this split's metric cache at `root` from this dataset."""
+    parts = ["python tools/eval_navsim.py mode=cache", f"split={cfg['split']}", f"metric={cfg['metric']}",
+             f"metric_cache={root}", "force_cache=true"]
+    parts += [f"{k}={cfg[k]}" for k in ("data_root", "maps_root", "splits_dir") if cfg[k] is not None]
+    return " ".join(parts)
+
+
+def prepare_cache(cfg: dict, paths: DatasetPaths, spec, loader):
+    """Open the split's metric cache (tied to this dataset), building entries that are absent or stale."""
+    workers = check_int(cfg["workers"], "option 'workers'", minimum=1)
+    root = cache_root(cfg, paths)
+    cache = MetricCache(root, rebuild_hint=rebuild_command(cfg, root), metric=cfg["metric"],
+                        dataset=dataset_id(paths.data_root))
+    try:
+        report = build_metric_cache(spec, cache, loader.tokens, workers=workers, force=bool(cfg["force_cache"]),
+                                    progress=bool(cfg["progress"]), loader=loader)
+    except MetricCacheMetricError as exc:  # metric= and metric_cache= disagree: a usage error
+        raise ConfigError(str(exc)) from None
+    print(f"metric cache {root}: {report.summary()}", flush=True)
+    return cache, report

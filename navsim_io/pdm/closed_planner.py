@@ -20,7 +20,7 @@ from navsim_io.pdm import ego, idm, metrics, metrics_v2
 from navsim_io.pdm.comfort import is_comfortable
 from navsim_io.pdm.idm_unroll import interpolate_path_poses, unroll
 from navsim_io.pdm.observation import Observation
-from navsim_io.pdm.scorer import multiplier, scene_context, weighted_score
+from navsim_io.pdm.score_parts import multiplier, scene_context, weighted_score
 from navsim_io.pdm.simulation import simulate
 from navsim_io.pdm.world import AGENT_TYPES, PDMWorld, STATE_VX
 

@@ -1,19 +1,13 @@
-"""nuPlan's Chrysler Pacifica, the ego vehicle of every NAVSIM evaluation, and its footprint."""
+"""The ego footprint: the corners and centre of nuPlan's Chrysler Pacifica (`navsim_io.vehicle`) at rear-axle states."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from navsim_io.geometry import box_corners
+from navsim_io.vehicle import (FRONT_LENGTH, HALF_LENGTH, HALF_WIDTH, LENGTH, REAR_AXLE_TO_CENTER,  # noqa: F401
+                               REAR_LENGTH, WHEEL_BASE, WIDTH)
 
-WIDTH = 1.1485 * 2.0
-FRONT_LENGTH = 4.049  # rear axle -> front bumper
-REAR_LENGTH = 1.127  # rear axle -> rear bumper
-LENGTH = FRONT_LENGTH + REAR_LENGTH
-HALF_LENGTH = LENGTH / 2.0
-HALF_WIDTH = WIDTH / 2.0
-REAR_AXLE_TO_CENTER = HALF_LENGTH - REAR_LENGTH  # 1.461 m
-WHEEL_BASE = 3.089
 
 # Point order of NAVSIM's BBCoordsIndex.
 FRONT_LEFT, REAR_LEFT, REAR_RIGHT, FRONT_RIGHT, CENTER = 0, 1, 2, 3, 4

@@ -289,7 +289,7 @@ def save_world(path: str | Path, world: PDMWorld, log_name: str = "", metric: st
 
     `metric` records which PDM-Closed the reference came from: NAVSIM's v1.1 and v2 caches differ (the planner
     selects its proposal with that version's scorer), so a cache serves one metric. `dataset` records the dataset
-    id (navsim_io.pipeline.dataset_id) the scene came from, checked on load. `source` records the log / map files
+    id (navsim_io.dataset.dataset_id) the scene came from, checked on load. `source` records the log / map files
     and scene window the world was built from (see `source_key`), checked by the builder and on load.
     """
     path = Path(path)

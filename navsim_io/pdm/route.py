@@ -23,7 +23,8 @@ import shapely
 
 from navsim_io.geometry import wrap_angle
 from navsim_io.maps.layers import SemanticMapLayer
-from navsim_io.pdm.ego import REAR_AXLE_TO_CENTER, footprint_coords
+from navsim_io.pdm.ego import footprint_coords
+from navsim_io.vehicle import REAR_AXLE_TO_CENTER
 
 ROUTE_WINDOW = 30  # Dijkstra target: last roadblock of a 30-roadblock window
 BACKWARD_DEPTH, FORWARD_DEPTH = 15, 30  # route correction BFS depths (in blocks, the start counting as 1)

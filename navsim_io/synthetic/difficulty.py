@@ -7,11 +7,11 @@ current speed handles; here the second test is the real thing, PDMS v1.1 of `Con
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from pathlib import Path
 
 from navsim_io.agents_basic import ConstantVelocityAgent
-from navsim_io.pdm.cache_builder import build_world
+from navsim_io.parallel import pool_context
+from navsim_io.pdm.world_builder import build_world
 from navsim_io.pdm.scorer import score_proposals
 from navsim_io.scene import SceneFilter, SceneLoader
 
@@ -48,7 +48,7 @@ def constant_velocity_scores(root, split: str, tokens_per_log: dict[str, list[st
     if workers <= 1:
         results = map(_log_scores, jobs)
     else:
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+        ctx = pool_context(inherit=True)
         with ctx.Pool(workers) as pool:
             results = pool.map(_log_scores, jobs)
     for part in results:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing as mp
 import shutil
 import signal
 from dataclasses import asdict, dataclass
@@ -27,6 +26,7 @@ import numpy as np
 from navsim_io.geometry import absolute_to_relative_se2, rotate_vectors
 from navsim_io.logs import CAMERA_CHANNELS, LIDAR_CHANNEL, link_frames, make_frame, write_log
 from navsim_io.maps.writer import write_maps_root
+from navsim_io.parallel import pool_context
 from navsim_io.scene import SceneFilter
 from navsim_io.fileio import atomic_write
 from navsim_io.sensors import write_jpeg, write_pcd
@@ -234,7 +234,7 @@ def _run(jobs: list[LogJob], workers: int, progress: bool) -> list[dict]:
                 if bar:
                     bar.update(1)
         else:
-            ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
+            ctx = pool_context(inherit=True)
             # imap returns results in job order, so the output does not depend on scheduling
             with ctx.Pool(workers, initializer=_ignore_sigint) as pool:
                 for result in pool.imap(generate_log, jobs, chunksize=1):

@@ -1,8 +1,9 @@
 """DeMoE2EAgent: the TransFuser encoder (perception) + the DeMo-E2E++ decoupled planner, registered as "demo_e2e".
 
 Config (the agent YAML, see configs/demo_e2e.yaml): ``agent``, ``checkpoint_path``, ``encoder`` (TransFuser keys,
-e2e.encoder.TRANSFUSER_DEFAULTS), ``planner`` (e2e.planner.PLANNER_DEFAULTS), ``loss`` (``bev_weight``,
-``agent_weight`` and e2e.mode_losses.LOSS_DEFAULTS), ``lr``, ``weight_decay``.  Loss (docs/model.md, 'Losses'):
+e2e.agents.transfuser.model.TRANSFUSER_DEFAULTS), ``planner`` (e2e.agents.demo.planner.PLANNER_DEFAULTS), ``loss``
+(``bev_weight``, ``agent_weight`` and e2e.agents.demo.losses.LOSS_DEFAULTS), ``lr``, ``weight_decay``.  Loss
+(docs/model.md, 'Losses'):
 L = w_bev L_bev + w_agent L_agent + w_ts L_ts + w_m L_m + w_final L_final, with TransFuser's BEV cross-entropy and
 Hungarian-matched agent terms (L_agent = BCE + box L1) and the planner's winner-take-all terms.
 """
@@ -11,20 +12,24 @@ from __future__ import annotations
 
 import torch
 
-from e2e.agents import AbstractAgent, load_if_given, register_agent
-from e2e.encoder import TransfuserEncoder, transfuser_config
-from e2e.features import (AbstractFeatureBuilder, AbstractTargetBuilder, TransfuserFeatureBuilder,
-                          TransfuserTargetBuilder)
-from e2e.losses import agent_detection_loss, bev_semantic_loss
-from e2e.mode_losses import LOSS_DEFAULTS, mode_distances, planner_loss, resolve_loss_config
-from e2e.planner import DeMoPlanner, resolve_planner_config
+from e2e.agents.base import AbstractAgent, load_if_given
+from e2e.agents.demo.losses import LOSS_DEFAULTS, mode_distances, planner_loss, resolve_loss_config
+from e2e.agents.demo.planner import DeMoPlanner, resolve_planner_config
+from e2e.agents.registry import register_agent
+from e2e.agents.transfuser.features import TransfuserFeatureBuilder, TransfuserTargetBuilder
+from e2e.agents.transfuser.loss import agent_detection_loss, bev_semantic_loss
+from e2e.agents.transfuser.model import TransfuserEncoder, transfuser_config
+from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder
+from navsim_io.config import merge
 from navsim_io.scene import SensorConfig, TrajectorySampling
 
-# "train" is the training tool's section of the same YAML (tools/train_e2e.py pops it); accepted here so that the
-# YAML also works as an agent config elsewhere (tools/eval_navsim.py agent_config=...), and not used.
-AGENT_KEYS = ("agent", "checkpoint_path", "encoder", "planner", "loss", "lr", "weight_decay", "train")
-PERCEPTION_LOSS_DEFAULTS = {"bev_weight": 1.0, "agent_weight": 1.0}
 OPTIMIZER_DEFAULTS = {"lr": 1e-4, "weight_decay": 1e-4}
+# The agent's config keys; the sections (None here) are completed by their own defaults. "train" is the training
+# tool's section of the same YAML (the main job pops it); accepted here so that the YAML also works as an agent
+# config elsewhere (tools/eval_navsim.py agent_config=...), and not used.
+AGENT_DEFAULTS = {"agent": None, "checkpoint_path": None, "encoder": None, "planner": None, "loss": None,
+                  **OPTIMIZER_DEFAULTS, "train": None}
+PERCEPTION_LOSS_DEFAULTS = {"bev_weight": 1.0, "agent_weight": 1.0}
 
 
 def planning_errors(trajectory: torch.Tensor, target: torch.Tensor,
@@ -41,15 +46,13 @@ def planning_errors(trajectory: torch.Tensor, target: torch.Tensor,
     return errors
 
 
+@register_agent("demo_e2e")
 class DeMoE2EAgent(AbstractAgent):
     """TransFuser encoder + DeMoPlanner; forward returns the planner's outputs (``trajectory`` = best mode) and
     the encoder's perception outputs (``agent_states``, ``agent_labels``, ``bev_semantic_map``)."""
 
     def __init__(self, config: dict | None = None):
-        config = dict(config or {})
-        unknown = sorted(set(config) - set(AGENT_KEYS))
-        if unknown:
-            raise KeyError(f"unknown demo_e2e config key(s) {unknown} (known: {list(AGENT_KEYS)})")
+        config = merge(AGENT_DEFAULTS, config or {}, strict=True, source="demo_e2e config")
         self._checkpoint_path = config.get("checkpoint_path")
         encoder_cfg = transfuser_config(config.get("encoder"))
         planner_cfg = resolve_planner_config(config.get("planner"))
@@ -67,7 +70,7 @@ class DeMoE2EAgent(AbstractAgent):
                              f"encoder's LiDAR range {radius}")
         self._config = {"agent": "demo_e2e", "checkpoint_path": self._checkpoint_path, "encoder": encoder_cfg,
                         "planner": planner_cfg, "loss": loss_cfg,
-                        **{k: config.get(k, v) for k, v in OPTIMIZER_DEFAULTS.items()}}
+                        **{k: config[k] for k in OPTIMIZER_DEFAULTS}}
         super().__init__(TrajectorySampling(num_poses=encoder_cfg["num_poses"], interval_length=0.5))
         # Same attribute name as TransfuserAgent, so NAVSIM / our TransFuser weights load into the encoder.
         self._transfuser_model = TransfuserEncoder(encoder_cfg)
@@ -127,6 +130,3 @@ class DeMoE2EAgent(AbstractAgent):
         groups = [{"params": decay, "weight_decay": self._config["weight_decay"]},
                   {"params": no_decay, "weight_decay": 0.0}]
         return torch.optim.AdamW(groups, lr=self._config["lr"])
-
-
-register_agent("demo_e2e", DeMoE2EAgent)

@@ -19,6 +19,7 @@ from torch import nn
 from e2e.layers.attention import AttentionBlock, feed_forward
 from e2e.layers.deform_attn import DeformableBEVAttention
 from e2e.layers.mamba import MambaStack
+from navsim_io.config import merge
 
 PLANNER_DEFAULTS: dict = {
     "d_model": 256,  # C; must equal the encoder's d_model
@@ -57,11 +58,7 @@ STATUS_VELOCITY = slice(4, 6)  # status_feature = driving_command(4) + velocity(
 
 def resolve_planner_config(config: dict | None) -> dict:
     """Defaults overlaid with ``config``; an unknown key is an error that names it."""
-    config = dict(config or {})
-    unknown = sorted(set(config) - set(PLANNER_DEFAULTS))
-    if unknown:
-        raise ValueError(f"unknown planner config key(s) {unknown}; known keys: {sorted(PLANNER_DEFAULTS)}")
-    resolved = {**PLANNER_DEFAULTS, **config}
+    resolved = merge(PLANNER_DEFAULTS, config or {}, strict=True, source="planner config")
     if resolved["motion_prior"] not in MOTION_PRIORS:
         raise ValueError(f"planner config 'motion_prior' = {resolved['motion_prior']!r}; known: {MOTION_PRIORS}")
     if resolved["hybrid_layers"] < 1:

@@ -1,6 +1,6 @@
-"""The plumbing every command shares: resolve a split's paths, open its loader, identify the dataset, and open
-(building what is missing) its metric cache — so the trainer, the evaluator and the renderer see one dataset the
-same way.
+"""One dataset, seen the same way by every command: where its split lives (`DatasetPaths`, generating the
+synthetic default on first use), how a split is opened (`open_split`, `LoaderSpec`), which split tokens it lacks,
+and the dataset id that keys every cache built from it.
 
 Caches are keyed by a dataset id, never by split name alone: tokens do not identify a scene across datasets (two
 synthetic presets with the same seed reuse token names), so caches of different datasets must not share a folder.
@@ -11,15 +11,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import shutil
-import sys
-import traceback
 from pathlib import Path
-from typing import Callable
 
 from navsim_io.config import ConfigError, check_int
-from navsim_io.fileio import atomic_write_bytes
 from navsim_io.paths import DatasetPaths
+from navsim_io.scene import SceneFilter, SceneLoader, SensorConfig
+from navsim_io.splits import read_split
 
 # The config keys these functions read, with the evaluator's defaults; tools embed them in their own configs.
 SPLIT_DEFAULTS = {
@@ -78,17 +75,34 @@ def dataset_id(data_root: Path) -> str:
     return f"{data_root.name}-{hashlib.sha1(text.encode()).hexdigest()[:10]}"
 
 
+@dataclasses.dataclass(frozen=True)
+class LoaderSpec:
+    """How to open a split's SceneLoader, picklable so each worker process opens its own (one log at a time)."""
+
+    data_path: Path
+    sensor_blobs_path: Path
+    scene_filter: SceneFilter
+    maps_root: Path | None = None
+
+    @classmethod
+    def of(cls, paths: DatasetPaths, scene_filter: SceneFilter) -> "LoaderSpec":
+        """The loader of `paths`' split (its navsim_logs/ and sensor_blobs/ folders and maps root)."""
+        return cls(paths.navsim_logs, paths.sensor_blobs, scene_filter, paths.maps_root)
+
+    def open(self, sensor_config: SensorConfig | None = None, log_names: list[str] | None = None) -> SceneLoader:
+        scene_filter = self.scene_filter
+        if log_names is not None:
+            scene_filter = dataclasses.replace(scene_filter, log_names=log_names, max_scenes=None)
+        return SceneLoader(self.data_path, self.sensor_blobs_path, scene_filter, sensor_config, self.maps_root)
+
+
 def open_split(cfg: dict, paths: DatasetPaths, sensor_config=None):
     """The split's LoaderSpec (re-openable in worker processes) and its loader."""
-    from navsim_io.pdm.cache_builder import LoaderSpec
-    from navsim_io.splits import read_split
-
     max_scenes = check_int(cfg["max_scenes"], "option 'max_scenes'", minimum=1, optional=True)
     data_split, scene_filter = read_split(paths.splits_dir, cfg["split"])
     if max_scenes is not None:
         scene_filter = dataclasses.replace(scene_filter, max_scenes=max_scenes)
-    spec = LoaderSpec(paths.data_root / "navsim_logs" / data_split, paths.data_root / "sensor_blobs" / data_split,
-                      scene_filter, paths.maps_root)
+    spec = LoaderSpec.of(paths.for_split(data_split), scene_filter)
     loader = spec.open(sensor_config)
     if not loader.tokens:
         raise ConfigError(f"split '{cfg['split']}' has no scenes in {spec.data_path} (wrong data_root or split?)")
@@ -149,95 +163,3 @@ def merged_sensor_config(configs):
         else:
             merged[f.name] = sorted({i for v in values if not isinstance(v, bool) for i in v}) or False
     return type(configs[0])(**merged)
-
-
-def cache_root(cfg: dict, paths: DatasetPaths) -> Path:
-    """`metric_cache=` if given, else one folder per dataset, split and metric (PDM-Closed differs per metric)."""
-    if cfg["metric_cache"]:
-        return Path(cfg["metric_cache"])
-    return paths.exp_root / "metric_cache" / dataset_id(paths.data_root) / f"{cfg['split']}_{cfg['metric']}"
-
-
-def feature_cache_root(paths: DatasetPaths) -> Path:
-    """Default training feature cache of a dataset (the builders' settings key entries inside it)."""
-    return paths.exp_root / "training_cache" / dataset_id(paths.data_root)
-
-
-def rebuild_command(cfg: dict, root: Path) -> str:
-    """The command that rebuilds this split's metric cache at `root` from this dataset."""
-    parts = ["python tools/eval_navsim.py mode=cache", f"split={cfg['split']}", f"metric={cfg['metric']}",
-             f"metric_cache={root}", "force_cache=true"]
-    parts += [f"{k}={cfg[k]}" for k in ("data_root", "maps_root", "splits_dir") if cfg[k] is not None]
-    return " ".join(parts)
-
-
-def prepare_cache(cfg: dict, paths: DatasetPaths, spec, loader):
-    """Open the split's metric cache (tied to this dataset), building entries that are absent or stale."""
-    from navsim_io.pdm.cache_builder import build_metric_cache
-    from navsim_io.pdm.metric_cache import MetricCache, MetricCacheMetricError
-
-    workers = check_int(cfg["workers"], "option 'workers'", minimum=1)
-    root = cache_root(cfg, paths)
-    cache = MetricCache(root, rebuild_hint=rebuild_command(cfg, root), metric=cfg["metric"],
-                        dataset=dataset_id(paths.data_root))
-    try:
-        report = build_metric_cache(spec, cache, loader.tokens, workers=workers, force=bool(cfg["force_cache"]),
-                                    progress=bool(cfg["progress"]), loader=loader)
-    except MetricCacheMetricError as exc:  # metric= and metric_cache= disagree: a usage error
-        raise ConfigError(str(exc)) from None
-    print(f"metric cache {root}: {report.summary()}", flush=True)
-    return cache, report
-
-
-RESULTS_KEY_FILE = "results_key.json"
-
-
-def file_key(path: str | Path) -> dict:
-    """What identifies a weights file's content cheaply: resolved path, size and modification time (a rewritten
-    last.pt changes it)."""
-    stat = Path(path).stat()
-    return {"path": str(Path(path).resolve()), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
-
-
-def drop_stale_results(out_dir: Path, key: dict) -> None:
-    """Remove the scores in `out_dir` if they were made under another `key` (dataset, weights), then record `key`.
-
-    The evaluator resumes from the rows already in `out_dir`; its stamp names the agent, the metric and the token
-    names, not the weights or the dataset behind them, so rows of other weights (training went on, another
-    checkpoint) or of another dataset (same token names) would otherwise be reused as they are.
-    """
-    out_dir = Path(out_dir)
-    marker = out_dir / RESULTS_KEY_FILE
-    if marker.is_file() and json.loads(marker.read_text()) != key:
-        from navsim_io.pdm.evaluation import OutputLockedError, locks_held_by_others
-
-        busy = locks_held_by_others(out_dir)
-        if busy:
-            raise OutputLockedError(
-                f"{out_dir} holds results of other weights or another dataset, but another run is writing there "
-                f"(lock file {busy[0][0]} is held by {busy[0][1]}): its files are not removed. Wait for it to "
-                f"finish or use another out= directory")
-        stale = [*out_dir.glob("pdm_score*"), *out_dir.glob("shard_*_of_*")]
-        for path in stale:
-            shutil.rmtree(path) if path.is_dir() else path.unlink()
-        print(f"{out_dir}: removed {len(stale)} result files of other weights or another dataset", flush=True)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(marker, (json.dumps(key, sort_keys=True) + "\n").encode())
-
-
-def run_command(body: Callable[[], int], on_interrupt: str = "rerun the same command to resume") -> int:
-    """A tool's exit codes, the same for every command: 2 for a usage error (its message alone), 130 when
-    interrupted (with what to do next), 1 for any other failure (the traceback for bug reports, then a one-line
-    reason). `--help` (SystemExit) passes through."""
-    try:
-        return body()
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"interrupted: {on_interrupt}", file=sys.stderr)
-        return 130
-    except Exception as exc:
-        traceback.print_exc()
-        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1

@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from navsim_io.config import merge
+
 LOSS_DEFAULTS: dict = {
     "ts_weight": 1.0,  # L_ts
     "mode_weight": 1.0,  # L_m
@@ -26,11 +28,7 @@ LOSS_DEFAULTS: dict = {
 
 def resolve_loss_config(config: dict | None) -> dict:
     """Defaults overlaid with ``config``; an unknown key is an error that names it."""
-    config = dict(config or {})
-    unknown = sorted(set(config) - set(LOSS_DEFAULTS))
-    if unknown:
-        raise ValueError(f"unknown planner loss config key(s) {unknown}; known keys: {sorted(LOSS_DEFAULTS)}")
-    return {**LOSS_DEFAULTS, **config}
+    return merge(LOSS_DEFAULTS, config or {}, strict=True, source="planner loss config")
 
 
 def mode_distances(mode_trajectories: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

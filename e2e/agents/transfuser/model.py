@@ -1,14 +1,13 @@
 """TransFuser: image + LiDAR ResNet branches fused by four GPT blocks, a BEV FPN, and the perception decoder.
 
 A re-implementation of NAVSIM's `transfuser_backbone.py` / `transfuser_model.py` (docs/data_format.md) with the
-same module names, so that NAVSIM's published checkpoints load (see `e2e.agents.load_navsim_checkpoint`), and with
+same module names, so that NAVSIM's published checkpoints load (see `e2e.agents.base.load_if_given`), and with
 the resolution and widths taken from the config, so that a small CPU model is the same code. `TransfuserEncoder`
 returns both TransFuser's own outputs (trajectory, agents, BEV map) and the tokens the DeMo planner consumes.
 """
 
 from __future__ import annotations
 
-import copy
 import math
 from pathlib import Path
 from typing import Any
@@ -18,7 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from e2e.features import lidar_resolution
+from e2e.agents.transfuser.features import lidar_resolution
+from navsim_io.config import merge
 
 # NAVSIM's TransfuserConfig (paper setting). `d_model` is NAVSIM's tf_d_model. Resolution-dependent values
 # (fusion anchors, LiDAR raster size, BEV token count) are derived from these rather than stored twice.
@@ -73,11 +73,7 @@ TRANSFUSER_DEFAULTS: dict[str, Any] = {
 
 def transfuser_config(overrides: dict | None = None) -> dict:
     """TRANSFUSER_DEFAULTS updated with `overrides`; an unknown key is an error naming it."""
-    config = copy.deepcopy(TRANSFUSER_DEFAULTS)
-    for key, value in (overrides or {}).items():
-        if key not in config:
-            raise KeyError(f"unknown TransFuser config key '{key}' (known: {', '.join(sorted(config))})")
-        config[key] = value
+    config = merge(TRANSFUSER_DEFAULTS, overrides or {}, strict=True, source="TransFuser config")
     nx, ny = lidar_resolution(config)
     for name, size in (("camera_height", config["camera_height"]), ("camera_width", config["camera_width"]),
                        ("LiDAR raster x", nx), ("LiDAR raster y", ny)):
