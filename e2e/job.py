@@ -7,7 +7,7 @@ Steps (each reuses finished work when rerun with the same name):
   2. the feature cache of the train split (<exp_root>/training_cache/<dataset id>, reused per builder settings);
   3. training of the agent in `agent:` with the `train:` settings (checkpoints/last.pt every epoch, best.pt by val
      loss; logs/epochs.csv); validation on every `val_every_nth_log`-th log of the train split;
-  4. the baselines: constant velocity, and the ego-status MLP (trained here too, quickly);
+  4. the baselines: constant velocity, standing still, and the ego-status MLP (trained here too, quickly);
   5. the PDM score (metric v1.1 by default) of every agent on the test split, one CSV per agent (NAVSIM columns),
      and a comparison table (comparison.txt / comparison.json);
   6. a report page of the best and worst test tokens of the trained agent (renders/report.png).
@@ -66,6 +66,7 @@ def defaults(agent_yaml: dict) -> dict:
         "train": train,
         "baselines": {
             "constant_velocity": True,
+            "stand_still": True,  # all-zero poses: the floor a learned planner must clear
             "ego_mlp": {
                 "enabled": True,
                 "agent": resolved_agent_config({"agent": "ego_mlp", "hidden_layer_dim": 512, "lr": 1e-3}),
@@ -176,8 +177,7 @@ def run_job(cfg: dict) -> int:
                                               Experiment(experiment.dir / "baselines" / "ego_mlp"), own_dir=True)
         agents.append(mlp)
         weights[mlp.name()] = {"checkpoint": timings["ego_mlp"]["checkpoint"], **timings["ego_mlp"]["weights"]}
-    if cfg["baselines"]["constant_velocity"]:
-        agents.append(build_basic_agent("constant_velocity"))
+    agents += [build_basic_agent(name) for name in ("constant_velocity", "stand_still") if cfg["baselines"][name]]
     if torch.distributed.is_initialized():  # training is over; rank 0 evaluates alone
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
