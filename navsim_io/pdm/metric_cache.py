@@ -231,6 +231,7 @@ class _Encoder:
         raise TypeError(f"cannot store a {type(value).__name__} in the metric cache")
 
 
+@functools.lru_cache(maxsize=None)
 def _allowed_class(path: str) -> type:
     module_name, _, qualname = path.partition(":")
     if not module_name.startswith(_ALLOWED_MODULE_PREFIX):
