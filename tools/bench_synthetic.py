@@ -32,7 +32,7 @@ def main(argv=None) -> None:
           f"{'full: frames':>12} {'est. min @2 workers':>20} {'est. MB':>8}")
     for name in names:
         full = get_preset(name)
-        preset = get_preset(name, train_logs=0, test_logs=int(cfg["logs"]))
+        preset = get_preset(name, train_logs=0, val_logs=0, test_logs=int(cfg["logs"]))
         out = Path(tempfile.mkdtemp(prefix=f"bench_synthetic_{name}_"))
         try:
             start = time.perf_counter()
@@ -43,7 +43,7 @@ def main(argv=None) -> None:
         finally:
             shutil.rmtree(out, ignore_errors=True)
         frames = meta["frames"]
-        full_frames = (full.train_logs + full.test_logs) * full.frames_per_log
+        full_frames = (full.train_logs + full.val_logs + full.test_logs) * full.frames_per_log
         per_frame_s = elapsed / frames * int(cfg["workers"])
         print(f"{name:8} {frames:6d} {elapsed:7.1f} {frames / elapsed:9.2f} {data / frames / 1e3:9.1f} "
               f"{maps / 1e6:8.1f} {full_frames:12d} {full_frames * per_frame_s / 2 / 60:20.1f} "

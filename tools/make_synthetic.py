@@ -1,9 +1,11 @@
-"""Generate a synthetic NAVSIM-format dataset (maps, logs, cameras, LiDAR, navtrain / navtest splits).
+"""Generate a synthetic NAVSIM-format dataset (maps, logs, cameras, LiDAR, navtrain / navval / navtest splits).
 
     python tools/make_synthetic.py preset=default seed=0 out=data/synthetic workers=2
 
-preset: tiny (tests, seconds) | default (the main job's data) | large. out defaults to the project's data dir
-($DEMO_E2E_DATA or <repo>/data/synthetic). Same seed -> byte-identical dataset, whatever the number of workers.
+preset: tiny (tests, seconds) | default (the main job's data) | large (docs/synthetic_world.md has their sizes).
+train_logs / val_logs / test_logs / frames_per_log override the preset's sizes (navval, the validation split, is
+filtered from the val logs like navtest). out defaults to the project's data dir ($DEMO_E2E_DATA or
+<repo>/data/synthetic). Same seed -> byte-identical dataset, whatever the number of workers.
 Prints the statistics that are also stored in <out>/synthetic_dataset.json.
 """
 
@@ -24,8 +26,8 @@ from navsim_io.synthetic.presets import tool_preset
 ON_INTERRUPT = ("rerun the same command to generate the dataset again (the interrupted one is marked "
                 "synthetic_dataset.partial, is never used as a dataset, and is replaced)")
 
-DEFAULTS = {"preset": "default", "seed": 0, "out": None, "workers": 2, "train_logs": None, "test_logs": None,
-            "frames_per_log": None}
+DEFAULTS = {"preset": "default", "seed": 0, "out": None, "workers": 2, "train_logs": None, "val_logs": None,
+            "test_logs": None, "frames_per_log": None}
 
 
 def _dir_size(path) -> int:
@@ -43,13 +45,17 @@ def print_statistics(meta: dict) -> None:
         print("  speed histogram: " + ", ".join(f"{k}: {100 * v:.1f}%" for k, v in sp["histogram"].items()))
         print("  scenes with: " + ", ".join(f"{k.replace('_', ' ')} {100 * v:.1f}%" for k, v in st["share"].items()))
     print(f"\nnavtest filter: {meta['navtest_filter']}")
+    for split, f in meta.get("filter", {}).items():
+        print(f"  {split}: {f['candidates']} moving candidates, {f['constant_velocity_solved']} solved by constant "
+              f"velocity, {f['unscored']} unscored, {f['kept_before_command_match']} kept before the command match")
 
 
 def generate(argv) -> int:
     cfg = parse_tool_args(argv, DEFAULTS, __doc__)
     preset = tool_preset(cfg)  # every size / count checked (usage error naming the key)
     out = default_synthetic_root() if cfg["out"] is None else Path(cfg["out"])
-    print(f"preset {preset.name}: {preset.train_logs} train + {preset.test_logs} test logs x {preset.frames_per_log} "
+    print(f"preset {preset.name}: {preset.train_logs} train + {preset.val_logs} val + {preset.test_logs} test logs x "
+          f"{preset.frames_per_log} "
           f"frames, front cameras {preset.front_hw[1]}x{preset.front_hw[0]}, others {preset.other_hw[1]}x"
           f"{preset.other_hw[0]}, LiDAR {preset.lidar.rings}x{preset.lidar.azimuth_steps} beams -> {out}")
     start = time.perf_counter()

@@ -4,6 +4,17 @@ It picks a route over roadblocks (turning at junctions), keeps its lane with a l
 speed (a bit under or over the limit, its own headway), slows for curves, stops for red lights, pedestrians and
 queues, changes lanes when the route needs it, when its lane is closed or blocked, and now and then for no
 reason. Good but imperfect, like the logged drivers NAVSIM scores as "human".
+
+Two things keep its logs scoreable the way real logs are (docs/synthetic_world.md):
+- tight turns are driven at a lateral acceleration the scorer's LQR tracker can follow from its zero-steering
+  start (TURN_LAT_ACC; open-road curves keep the livelier CURVE_LAT_ACC);
+- it keeps its straight-ahead projection clear (what the TTC metric checks): approaching or turning past queued
+  or oncoming cars it slows until TTC_HORIZON_S at its current speed and heading stays clear of every box but its
+  lead's; inside a junction never below JUNCTION_MIN_SPEED, so it clears the junction before crossing traffic
+  gets green instead of crawling through it.
+Its imperfections, drawn per log: a late braker (LATE_BRAKER_PROB) brakes later and harder for red lights and
+stopped cars; a lane-offset driver (LANE_OFFSET_PROB) keeps a constant offset of up to LANE_OFFSET_MAX from the
+centre; every driver wobbles a few centimetres and picks its own speed factor and headway.
 """
 
 from __future__ import annotations
@@ -19,6 +30,16 @@ EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 5.176, 2.297, 1.777  # nuPlan's Chrysler Pac
 REAR_AXLE_TO_CENTER = 1.461
 TURN_WEIGHTS = {"straight": 0.4, "left": 0.28, "right": 0.32}
 LANE_CHANGE_S = 4.0
+FRONT_LENGTH = REAR_AXLE_TO_CENTER + EGO_LENGTH / 2  # rear axle -> front bumper
+CURVE_LAT_ACC = 2.0        # m/s^2 on open-road curves
+TURN_LAT_ACC = 1.4         # m/s^2 on junction connectors (tight turns)
+TTC_HORIZON_S = 1.2        # the straight-ahead projection kept clear (NAVSIM's TTC looks 1 s ahead)
+TTC_MARGIN = 0.35          # m added around every box (laterally) and before it
+TTC_STANDOFF = 1.5         # m the projection stops short of a box (the ego never creeps up to one)
+JUNCTION_MIN_SPEED = 3.0   # m/s the projection rule never slows it below inside a junction (IDM still may)
+LATE_BRAKER_PROB = 0.15    # share of logs whose driver brakes late (IDM comfortable decel 3.4 instead of 2.2)
+LANE_OFFSET_PROB = 0.3     # share of logs whose driver keeps off the lane centre ...
+LANE_OFFSET_MAX = 0.3      # ... by up to this much (m), constant over the log
 
 
 def plan_route(town: Town, start_lane: int, rng: np.random.Generator, length: float) -> list[int]:
@@ -58,10 +79,15 @@ class Expert:
         self.path = LanePath(town, plan_lanes(town, start_lane, route))
         self.s = start_s
         self.v = v_init
-        self.speed_factor = float(rng.uniform(0.88, 1.04))
+        self.speed_factor = float(rng.uniform(0.97, 1.08))
         self.headway = float(rng.uniform(1.3, 1.9))
         self.a_max = float(rng.uniform(1.3, 2.0))
         self.wobble = (float(rng.uniform(0.03, 0.12)), float(rng.uniform(5.0, 11.0)), float(rng.uniform(0, 6.3)))
+        traits = np.random.default_rng(rng.integers(2 ** 32))  # the driver's imperfections (one draw of `rng`)
+        self.late_braker = bool(traits.random() < LATE_BRAKER_PROB)
+        self.comfort_decel = 3.4 if self.late_braker else 2.2
+        self.lane_offset = float(traits.uniform(-LANE_OFFSET_MAX, LANE_OFFSET_MAX)) \
+            if traits.random() < LANE_OFFSET_PROB else 0.0
         self.offset0, self.lc_start, self.lc_side = 0.0, -1e9, 0
         self.last_lead: tuple[float, float, int] = (np.inf, 0.0, -1)
         self.last_stop_gap = np.inf
@@ -71,7 +97,7 @@ class Expert:
         tau = (t - self.lc_start) / LANE_CHANGE_S
         lc = self.offset0 * 0.5 * (1.0 + np.cos(np.pi * tau)) if 0.0 <= tau < 1.0 else 0.0
         amp, period, phase = self.wobble
-        return lc + amp * np.sin(2 * np.pi * t / period + phase)
+        return lc + self.lane_offset + amp * np.sin(2 * np.pi * t / period + phase)
 
     def pose(self, t: float) -> np.ndarray:
         """Global rear-axle pose (x, y, heading), including the lane-change offset and wobble."""
@@ -164,25 +190,79 @@ class Expert:
         if target is not None and self._gap_free(target, agents):
             self._change_to(target, t)
 
+    def _turn_speed(self, v_max: float, horizon: float = 45.0, decel: float = 1.6) -> float:
+        """Highest speed that reaches every junction connector within `horizon` at TURN_LAT_ACC for its sharpest
+        curvature, held through the whole connector (a driver who stays slow until the turn is done)."""
+        v = v_max
+        first = self.path.lane_index_at(self.s)
+        for i in range(first, len(self.path.lanes)):
+            start, end = self.path.lane_start[i], self.path.lane_end(i)
+            if start - self.s > horizon:
+                break
+            if not self.town.lanes[self.path.lanes[i]].is_connector:
+                continue
+            mask = (self.path.s >= max(start, self.s)) & (self.path.s <= end)
+            if not np.any(mask):
+                continue
+            kappa = max(float(np.max(self.path.kappa[mask])), 1e-4)
+            v_turn = np.sqrt(TURN_LAT_ACC / kappa)
+            v = min(v, float(np.sqrt(v_turn ** 2 + 2 * decel * max(0.0, start - self.s))))
+        return v
+
+    def _clear_projection_acc(self, t: float, agents: AgentState, lead: int) -> float:
+        """Acceleration that keeps TTC_HORIZON_S of straight-ahead driving at the current speed, plus TTC_STANDOFF,
+        clear of every box but the lead's (IDM follows that one; +inf when nothing is in the way)."""
+        if len(agents.ids) == 0 or self.v < 0.5:
+            return np.inf
+        p = self.pose(t)
+        c, sn = np.cos(p[2]), np.sin(p[2])
+        rel = agents.xy - p[:2]
+        reach = FRONT_LENGTH + self.v * TTC_HORIZON_S + 8.0
+        near = np.einsum("ij,ij->i", rel, rel) < reach * reach
+        if not np.any(near):
+            return np.inf
+        rel = rel[near]
+        along = rel[:, 0] * c + rel[:, 1] * sn
+        lat = -rel[:, 0] * sn + rel[:, 1] * c
+        dh = agents.heading[near] - p[2]
+        cd, sd = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+        half_lat = 0.5 * (sd * agents.length[near] + cd * agents.width[near])
+        half_along = 0.5 * (cd * agents.length[near] + sd * agents.width[near])
+        gap = along - half_along - FRONT_LENGTH - TTC_MARGIN
+        hit = (np.abs(lat) < EGO_WIDTH / 2 + half_lat + TTC_MARGIN) & (along > 0.0) & (gap < reach)
+        if 0 <= lead < len(near) and near[lead]:
+            hit[int(np.sum(near[:lead]))] = False
+        if not np.any(hit):
+            return np.inf
+        v_allowed = max(0.0, float(np.min(gap[hit])) - TTC_STANDOFF) / TTC_HORIZON_S
+        if self.town.lanes[self.current_lane()].is_connector:
+            v_allowed = max(v_allowed, JUNCTION_MIN_SPEED)  # inside a junction: clear it, never crawl
+        return max((v_allowed - self.v) / 0.75, -4.5) if v_allowed < self.v else np.inf
+
     # ----------------------------------------------------------------------------------------------- control
     def step(self, dt: float, t: float, agents: AgentState) -> None:
         self._extend_route()
         self._maybe_change_lane(t, dt, agents)
         lane = self.town.lanes[self.current_lane()]
-        v0 = self.path.curve_speed(self.s, self.speed_factor * lane.speed_limit, 1.8, 1.6)
+        v_max = self.speed_factor * lane.speed_limit
+        v0 = min(self.path.curve_speed(self.s, v_max, CURVE_LAT_ACC, 1.6), self._turn_speed(v_max))
         horizon = max(35.0, self.v * 4.5 + 15.0)
         half = EGO_LENGTH / 2
         centre = self.s + REAR_AXLE_TO_CENTER
-        gap, v_lead, j = lead_on_path(self.path, centre, half, EGO_WIDTH, agents, -1, horizon)
+        b = self.comfort_decel
+        # the corridor covers the ego's offset from the centreline too (lane offset + wobble), never narrower
+        corridor = EGO_WIDTH + 2.0 * (abs(self.lane_offset) + self.wobble[0])
+        gap, v_lead, j = lead_on_path(self.path, centre, half, corridor, agents, -1, horizon)
         self.last_lead = (gap, v_lead, j)
-        acc = idm_acceleration(self.v, v0, gap, v_lead, self.a_max, 2.2, self.headway, 3.0)
+        acc = idm_acceleration(self.v, v0, gap, v_lead, self.a_max, b, self.headway, 3.0)
         stop = red_light_gap(self.path, self.town, centre + half, self.v, t, horizon, agents.approaching)
         self.last_stop_gap = stop
         if np.isfinite(stop):
-            acc = min(acc, idm_acceleration(self.v, v0, stop + 1.0, 0.0, self.a_max, 2.2, self.headway, 1.0))
+            acc = min(acc, idm_acceleration(self.v, v0, stop + 1.0, 0.0, self.a_max, b, self.headway, 1.0))
         end_gap = self.path.length - (centre + half)
         if end_gap < horizon:
-            acc = min(acc, idm_acceleration(self.v, v0, end_gap, 0.0, self.a_max, 2.2, self.headway, 1.0))
+            acc = min(acc, idm_acceleration(self.v, v0, end_gap, 0.0, self.a_max, b, self.headway, 1.0))
+        acc = min(acc, self._clear_projection_acc(t, agents, j))
         acc = float(np.clip(acc, -7.0, self.a_max))
         self.v = max(0.0, self.v + acc * dt)
         self.s += self.v * dt

@@ -64,6 +64,7 @@ PROBABILITY = float_rule(0.0, 1.0)
 PRESET_RULES: dict[str, Rule] = {
     # a split may be empty (tools/bench_synthetic.py makes test logs only), the dataset may not: Preset.__post_init__
     "train_logs": int_rule(0),
+    "val_logs": int_rule(0),
     "test_logs": int_rule(0),
     "frames_per_log": int_rule(MIN_FRAMES_PER_LOG, why=FRAMES_WHY),
     "front_hw": image_hw_rule,
@@ -112,6 +113,7 @@ class Preset:
     lidar: LidarSpec
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     jpeg_quality: int = 88
+    val_logs: int = 0  # held-out trainval logs of the navval split (filtered like navtest)
 
     def __post_init__(self) -> None:
         """Every size and count is checked (and normalised, e.g. 30.0 -> 30) whenever a preset is built, also by
@@ -127,7 +129,7 @@ class Preset:
                 object.__setattr__(self, key, value)  # frozen: the dataclass idiom for __post_init__
         for section, values in nested.items():
             object.__setattr__(self, section, replace(getattr(self, section), **values))
-        if self.train_logs + self.test_logs < 1:
+        if self.train_logs + self.test_logs < 1:  # navval alone is no dataset
             raise ConfigError(f"{where}train_logs + test_logs must be at least 1, got {self.train_logs} + "
                               f"{self.test_logs} (the dataset would be empty)")
         if self.lidar.min_elevation_deg >= self.lidar.max_elevation_deg:
@@ -135,12 +137,17 @@ class Preset:
                               f"lidar.max_elevation_deg ({self.lidar.max_elevation_deg})")
 
 
+# Sizes (docs/synthetic_world.md has the measured scene counts and times): navtest keeps roughly a third of a test
+# log's windows (near-static and constant-velocity-solved scenes go, then the command mix is matched to navtrain's),
+# so the default's 64 test logs give >= 500 navtest scenes from >= 30 logs; navval is the same filter on 16 held-out
+# trainval logs (model choices are made there, never on navtest).
 PRESETS = {
     "tiny": Preset("tiny", 1, 1, 30, (144, 256), (36, 64), LidarSpec(rings=16, azimuth_steps=360, max_range=60.0),
-                   TrafficConfig(pedestrians=40)),
-    "default": Preset("default", 40, 12, 40, (270, 480), (90, 160), LidarSpec(rings=16, azimuth_steps=400,
-                                                                              max_range=64.0)),
-    "large": Preset("large", 160, 40, 60, (360, 640), (144, 256), LidarSpec(rings=32, azimuth_steps=1024)),
+                   TrafficConfig(pedestrians=40), val_logs=1),
+    "default": Preset("default", 48, 64, 40, (270, 480), (90, 160), LidarSpec(rings=16, azimuth_steps=400,
+                                                                              max_range=64.0), val_logs=16),
+    "large": Preset("large", 160, 120, 60, (360, 640), (144, 256), LidarSpec(rings=32, azimuth_steps=1024),
+                    val_logs=40),
 }
 
 
@@ -164,6 +171,7 @@ TOOL_RULES: dict[str, Rule] = {
     "workers": int_rule(1),
     "out": out_rule,
     "train_logs": int_rule(1, optional=True),
+    "val_logs": int_rule(0, optional=True),
     "test_logs": int_rule(1, optional=True),
     "frames_per_log": int_rule(MIN_FRAMES_PER_LOG, optional=True, why=FRAMES_WHY),
 }
@@ -185,5 +193,5 @@ def tool_preset(cfg: dict[str, Any]) -> Preset:
     """The preset tools/make_synthetic.py asks for: its keys checked against TOOL_RULES (and written back into `cfg`
     normalised), then the logs / frames overrides applied (the result is checked against PRESET_RULES)."""
     cfg.update(apply_rules(cfg, TOOL_RULES))
-    overrides = {k: cfg[k] for k in ("train_logs", "test_logs", "frames_per_log") if cfg[k] is not None}
+    overrides = {k: cfg[k] for k in ("train_logs", "val_logs", "test_logs", "frames_per_log") if cfg[k] is not None}
     return get_preset(cfg["preset"], **overrides)

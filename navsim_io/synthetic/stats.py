@@ -67,6 +67,48 @@ def select_navtest(windows: list[dict], cv_scores: dict[str, float | None] | Non
     return keep
 
 
+COMMAND_MARGIN = 0.03  # a filtered split's command share may exceed navtrain's by this much (3 x 0.03 < 10 points)
+MIN_MIX_WINDOWS = 100  # navtrain windows needed before its command mix is imposed (a tiny dataset's mix is noise)
+
+
+def command_shares(windows: list[dict]) -> np.ndarray:
+    """(4,) shares of the left / straight / right / unknown driving commands of the windows' current frames."""
+    if not windows:
+        return np.zeros(4)
+    return np.bincount([w["current"]["command"] for w in windows], minlength=4)[:4] / len(windows)
+
+
+def match_command_mix(windows: list[dict], target: np.ndarray, margin: float = COMMAND_MARGIN) -> list[dict]:
+    """A subset whose every command share is at most target + margin, in the windows' order.
+
+    The constant-velocity filter keeps most turns and few straight scenes, so a filtered split is turn-heavy; this
+    brings its mix back to navtrain's: while some command's share is above target + margin, one window of the
+    command furthest above it is dropped (commands under their target are never touched). With four commands each
+    at most target + margin, a command under its target is short of it by at most 3 x margin. Which windows of a
+    command stay is decided by their tokens' order (tokens are hashes: an even spread over logs, independent of
+    workers). Where no subset can match (a command navtrain has is missing entirely), the windows are kept as
+    they are.
+    """
+    if not windows:
+        return []
+    commands = np.array([w["current"]["command"] for w in windows])
+    keep = np.bincount(commands, minlength=4)[:4].astype(int)
+    caps = np.asarray(target, dtype=float) + margin
+    while keep.sum() > 0:
+        excess = keep / keep.sum() - caps
+        worst = int(np.argmax(excess))
+        if excess[worst] <= 1e-12:
+            break
+        keep[worst] -= 1
+    if keep.sum() == 0:
+        return list(windows)
+    chosen = set()
+    for c in range(4):
+        tokens = sorted(w["token"] for w, wc in zip(windows, commands) if wc == c)
+        chosen.update(tokens[: keep[c]])
+    return [w for w in windows if w["token"] in chosen]
+
+
 def moving_windows(windows: list[dict]) -> list[dict]:
     """The windows that are not near-static (the candidates the PDM-based filter scores)."""
     return [w for w in windows if _cv_errors(w)[0] >= STATIC_DISPLACEMENT]

@@ -27,6 +27,7 @@ SIZES = {
     "generic_object": ((0.5, 1.2), (0.5, 1.0), (0.6, 1.2)),
 }
 STATIC_KINDS = ("traffic_cone", "barrier", "czone_sign", "generic_object")
+PED_LOOK_S = 2.0  # s: a pedestrian does not step where a car will be within this time
 
 
 def draw_size(rng: np.random.Generator, category: str) -> tuple[float, float, float]:
@@ -195,7 +196,7 @@ class Pedestrian:
     """Walks along a polyline at constant speed, waits at the ends, then walks back (cross, wait, return).
 
     Its own clock only runs while the way ahead is free, so a pedestrian waits for a car stopped across its path
-    instead of walking through it (it does not wait for moving cars: those must yield).
+    and does not step in front of a car that would reach its next step within PED_LOOK_S (it lets it pass).
     """
 
     track: str
@@ -284,8 +285,15 @@ class Traffic:
         ped_h = agents.heading[first: first + len(self.pedestrians)]
         ahead = ped_xy + 1.2 * np.stack([np.cos(ped_h), np.sin(ped_h)], axis=1)
         cars = agents.length >= 1.5
-        d = np.linalg.norm(ahead[:, None, :] - agents.xy[None, cars], axis=2)
-        blocked = np.any((d < 0.5 * agents.length[None, cars] + 0.6) & (agents.speed[None, cars] < 0.5), axis=1)
+        rel = ahead[:, None, :] - agents.xy[None, cars]
+        ch, sh = np.cos(agents.heading[cars]), np.sin(agents.heading[cars])
+        along = rel[..., 0] * ch + rel[..., 1] * sh
+        across = -rel[..., 0] * sh + rel[..., 1] * ch
+        half = 0.5 * agents.length[None, cars] + 0.8
+        # the car's box and, for a moving car, where it will be in the next PED_LOOK_S
+        reach = half + agents.speed[None, cars] * PED_LOOK_S
+        blocked = np.any((along > -half) & (along < reach) &
+                         (np.abs(across) < 0.5 * agents.width[None, cars] + 0.8), axis=1)
         walking = agents.speed[first: first + len(self.pedestrians)] > 0
         for ped, stop in zip(self.pedestrians, blocked & walking):
             if not stop:

@@ -5,10 +5,13 @@ Layout (the tree `navsim_io.paths.DatasetPaths` expects):
     <out>/maps/                          nuplan-maps-v1.0 root, one town per location
     <out>/navsim_logs/{trainval,test}/   <log>.pkl
     <out>/sensor_blobs/{trainval,test}/  <log>/<CHANNEL>/<token>.jpg, <log>/MergedPointCloud/<token>.pcd
-    <out>/splits/                        navtrain.yaml, navtest.yaml (+ scene_filter/)
+    <out>/splits/                        navtrain.yaml, navval.yaml, navtest.yaml (+ scene_filter/)
     <out>/synthetic_dataset.json         preset, seed, statistics (no timings: the file is part of the output)
 
-Every log gets its own RNG from (seed, split, index) and tokens are hashes of (seed, log, what), so the output
+navtrain is every window of the train logs; navval (held-out trainval logs) and navtest (the test logs) are filtered
+the same way (difficulty.py, stats.select_navtest) and matched to navtrain's driving-command mix.
+
+Every log gets its own RNG from (seed, role, index) and tokens are hashes of (seed, log, what), so the output
 does not depend on the number of workers or on scheduling, and the same seed gives byte-identical files.
 """
 
@@ -39,12 +42,18 @@ from navsim_io.synthetic.presets import Preset
 from navsim_io.synthetic.scenery import frame_parts
 from navsim_io.synthetic.simulation import simulate_log
 from navsim_io.synthetic.difficulty import CV_SOLVED_PDMS, constant_velocity_scores
-from navsim_io.synthetic.stats import dataset_statistics, moving_windows, scene_windows, select_navtest
+from navsim_io.synthetic.stats import (COMMAND_MARGIN, MIN_MIX_WINDOWS, command_shares, dataset_statistics,
+                                       match_command_mix, moving_windows, scene_windows, select_navtest)
 from navsim_io.synthetic.town import LOCATIONS, build_town, town_map_layers
 
 MARKER = "synthetic_dataset.json"
 PARTIAL = "synthetic_dataset.partial"  # present while a generation runs (or was interrupted)
-SPLITS = (("navtrain", "trainval"), ("navtest", "test"))
+# split name, data split (folder), log role. navval's logs sit in trainval (as NAVSIM's val logs do) but are
+# disjoint from navtrain's: a log belongs to exactly one role.
+SPLITS = (("navtrain", "trainval", "train"), ("navval", "trainval", "val"), ("navtest", "test", "test"))
+ROLES = {"train": ("trainval", 0, 2, 0), "val": ("trainval", 4, 5, 2), "test": ("test", 1, 3, 1)}
+# role -> (data split, simulation RNG stream, sensor RNG stream, timestamp block of 10^12 µs); train and test keep
+# the streams they always had, so adding navval changed neither split's logs.
 ANNOTATION_RADIUS = 80.0
 TIMESTAMP_BASE = 1_620_000_000_000_000  # µs; log k starts k hours later
 NUM_HISTORY, NUM_FUTURE = 4, 10
@@ -64,6 +73,7 @@ class LogJob:
     seed: int
     index: int
     preset: Preset
+    role: str = "train"  # train | val | test (ROLES)
 
 
 class _World:
@@ -108,8 +118,9 @@ def generate_log(job: LogJob) -> dict:
     """Simulate, render and write one log; return what the split filter and statistics need."""
     preset = job.preset
     town, calibs, renderers, scanner = _World.get(job.location, job.seed, preset)
-    rng = np.random.default_rng([job.seed, 0 if job.split == "trainval" else 1, job.index])
-    sensor_rng = np.random.default_rng([job.seed, 2 if job.split == "trainval" else 3, job.index])
+    _, stream, sensor_stream, block = ROLES[job.role]
+    rng = np.random.default_rng([job.seed, stream, job.index])
+    sensor_rng = np.random.default_rng([job.seed, sensor_stream, job.index])
     trace = simulate_log(town, rng, preset.frames_per_log, lambda kind, i: token16(job.seed, job.log_name, kind, i),
                          preset.traffic)
     out = Path(job.out)
@@ -117,7 +128,7 @@ def generate_log(job: LogJob) -> dict:
     route = [str(g) for g in trace.route]
     scene_token = token16(job.seed, job.log_name, "scene")
     frames, summary_frames = [], []
-    t0 = TIMESTAMP_BASE + job.index * 3_600_000_000 + (0 if job.split == "trainval" else 10 ** 12)
+    t0 = TIMESTAMP_BASE + job.index * 3_600_000_000 + block * 10 ** 12
     for i, state in enumerate(trace.frames):
         token = token16(job.seed, job.log_name, "frame", i)
         boxes, names, velocities, tracks = _annotations(state.agents, state.ego_pose)
@@ -142,18 +153,22 @@ def generate_log(job: LogJob) -> dict:
                                **state.flags})
     link_frames(frames)
     write_log(out / "navsim_logs" / job.split / f"{job.log_name}.pkl", frames)
-    return {"log_name": job.log_name, "split": job.split, "location": job.location, "frames": summary_frames}
+    return {"log_name": job.log_name, "split": job.split, "role": job.role, "location": job.location,
+            "frames": summary_frames}
 
 
 def log_jobs(out: Path, preset: Preset, seed: int) -> list[LogJob]:
-    """Train logs and test logs (disjoint, each with its own RNG), cycling through the four towns."""
+    """Train, val and test logs (disjoint, each with its own RNG), cycling through the four towns. Train and test
+    logs keep their historical names (synthetic-<seed>_<split>_<i>_<town>); val logs are ..._val_<i>_<town>."""
     jobs = []
-    for split, count in (("trainval", preset.train_logs), ("test", preset.test_logs)):
+    for role, count in (("train", preset.train_logs), ("val", preset.val_logs), ("test", preset.test_logs)):
+        split = ROLES[role][0]
         for i in range(count):
             location = LOCATIONS[i % len(LOCATIONS)]
             short = location.split("-")[2]
-            jobs.append(LogJob(str(out), split, f"synthetic-{seed}_{split}_{i:04d}_{short}", location, seed, i,
-                               preset))
+            name = "val" if role == "val" else split
+            jobs.append(LogJob(str(out), split, f"synthetic-{seed}_{name}_{i:04d}_{short}", location, seed, i,
+                               preset, role))
     return jobs
 
 
@@ -183,30 +198,46 @@ def generate_dataset(out, preset: Preset, seed: int = 0, workers: int = 1, progr
     write_maps_root(out / "maps", {loc: town_map_layers(build_town(loc, seed)) for loc in LOCATIONS})
     jobs = log_jobs(out, preset, seed)
     summaries = _run(jobs, workers, progress)
-    windows = {split: scene_windows([s for s in summaries if s["split"] == split], NUM_HISTORY, NUM_FUTURE)
-               for split in ("trainval", "test")}
-    candidates: dict[str, list[str]] = {}
-    for w in moving_windows(windows["test"]):
-        candidates.setdefault(w["log_name"], []).append(w["token"])
-    cv_scores = constant_velocity_scores(out, "test", candidates, NUM_HISTORY, NUM_FUTURE, workers)
-    chosen = {"navtrain": windows["trainval"], "navtest": select_navtest(windows["test"], cv_scores,
-                                                                         CV_SOLVED_PDMS)}
-    for name, data_split in SPLITS:
-        logs = sorted({w["log_name"] for w in windows[data_split]})
+    windows = {role: scene_windows([s for s in summaries if s["role"] == role], NUM_HISTORY, NUM_FUTURE)
+               for role in ROLES}
+    train_mix = command_shares(windows["train"])
+    chosen = {"navtrain": windows["train"]}
+    filtered: dict[str, dict] = {}
+    for name, data_split, role in SPLITS[1:]:
+        candidates: dict[str, list[str]] = {}
+        for w in moving_windows(windows[role]):
+            candidates.setdefault(w["log_name"], []).append(w["token"])
+        cv_scores = constant_velocity_scores(out, data_split, candidates, NUM_HISTORY, NUM_FUTURE, workers)
+        kept = select_navtest(windows[role], cv_scores, CV_SOLVED_PDMS)
+        chosen[name] = match_command_mix(kept, train_mix) if len(windows["train"]) >= MIN_MIX_WINDOWS else kept
+        filtered[name] = {"candidates": sum(len(v) for v in candidates.values()),
+                          "constant_velocity_solved": sum(1 for v in cv_scores.values()
+                                                          if v is not None and v >= CV_SOLVED_PDMS),
+                          "unscored": sum(1 for v in cv_scores.values() if v is None),
+                          "kept_before_command_match": len(kept)}
+    for name, data_split, role in SPLITS:
+        if role == "val" and not preset.val_logs:
+            continue  # no held-out logs: no navval split (bench_synthetic's test-only datasets)
+        logs = sorted({w["log_name"] for w in windows[role]})
         scene_filter = SceneFilter(num_history_frames=NUM_HISTORY, num_future_frames=NUM_FUTURE, frame_interval=1,
                                    has_route=True, log_names=logs, tokens=[w["token"] for w in chosen[name]])
         write_split(out / "splits", name, data_split, scene_filter)
-    stats = {name: dataset_statistics(chosen[name]) for name, _ in SPLITS}
-    meta = {"preset": asdict(preset), "seed": seed, "logs": {split: sum(s["split"] == split for s in summaries)
-                                                                 for split in ("trainval", "test")},
+    stats = {name: dataset_statistics(chosen[name]) for name, _, role in SPLITS
+             if role != "val" or preset.val_logs}
+    meta = {"preset": asdict(preset), "seed": seed,
+            "logs": {split: sum(s["split"] == split for s in summaries) for split in ("trainval", "test")},
+            "logs_per_split": {name: sum(s["role"] == role for s in summaries) for name, _, role in SPLITS},
             "frames": sum(len(s["frames"]) for s in summaries), "statistics": stats,
             "navtest_filter": f"drop near-static scenes (human moves < 1 m in 4 s) and scenes the constant-velocity "
-                              f"agent already solves (its PDMS v1.1 by navsim_io.pdm >= {CV_SOLVED_PDMS}); "
-                              f"navtrain keeps every window",
-            "navtest_candidates": sum(len(v) for v in candidates.values()),
-            "navtest_constant_velocity_solved": sum(1 for v in cv_scores.values()
-                                                    if v is not None and v >= CV_SOLVED_PDMS),
-            "navtest_unscored": sum(1 for v in cv_scores.values() if v is None)}
+                              f"agent already solves (its PDMS v1.1 by navsim_io.pdm >= {CV_SOLVED_PDMS}), then "
+                              f"match navtrain's driving-command mix (no command more than "
+                              f"{100 * COMMAND_MARGIN:g} points above it, once navtrain has >= {MIN_MIX_WINDOWS} "
+                              f"scenes); navval is filtered the same way on held-out trainval logs; navtrain keeps "
+                              f"every window",
+            "navtest_candidates": filtered["navtest"]["candidates"],
+            "navtest_constant_velocity_solved": filtered["navtest"]["constant_velocity_solved"],
+            "navtest_unscored": filtered["navtest"]["unscored"],
+            "filter": filtered}
     # The completion stamp, last: every file above is written (each atomically) before it appears, and it appears
     # whole (temporary file + rename, fsynced). PARTIAL goes after it, so there is no moment with neither.
     stamp = (json.dumps(meta, indent=1, sort_keys=True) + "\n").encode()
