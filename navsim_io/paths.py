@@ -24,6 +24,16 @@ def default_synthetic_root(env: Mapping[str, str] | None = None) -> Path:
     return Path(env["DEMO_E2E_DATA"]) if env.get("DEMO_E2E_DATA") else REPO_ROOT / "data" / "synthetic"
 
 
+def logs_dir(data_root, split: str) -> Path:
+    """<data_root>/navsim_logs/<split>: the log pickles of one data split (the layout, in one place)."""
+    return Path(data_root) / "navsim_logs" / split
+
+
+def sensor_blobs_dir(data_root, split: str) -> Path:
+    """<data_root>/sensor_blobs/<split>: the camera JPEGs and LiDAR PCDs of one data split."""
+    return Path(data_root) / "sensor_blobs" / split
+
+
 @dataclass(frozen=True)
 class DatasetPaths:
     """Resolved roots of one split; build with `DatasetPaths.resolve`."""
@@ -37,11 +47,11 @@ class DatasetPaths:
 
     @property
     def navsim_logs(self) -> Path:
-        return self.data_root / "navsim_logs" / self.split
+        return logs_dir(self.data_root, self.split)
 
     @property
     def sensor_blobs(self) -> Path:
-        return self.data_root / "sensor_blobs" / self.split
+        return sensor_blobs_dir(self.data_root, self.split)
 
     def for_split(self, data_split: str) -> "DatasetPaths":
         """The same roots for another folder under navsim_logs/ and sensor_blobs/ (a split YAML's data_split)."""

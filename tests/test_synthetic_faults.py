@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib.util
+import importlib
 import json
 from pathlib import Path
 
@@ -24,10 +24,7 @@ TINY = get_preset("tiny", frames_per_log=20)
 
 
 def _tool():
-    spec = importlib.util.spec_from_file_location("make_synthetic_faults", REPO / "tools" / "make_synthetic.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module("tools.make_synthetic")
 
 
 def _hashes(root: Path) -> dict[str, str]:

@@ -9,15 +9,17 @@ world is right, painted cars sit inside their wireframes and LiDAR returns fill 
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from navsim_io.config import parse_tool_args
+from demo_cli import run_command
+from navsim_io import vehicle
+from navsim_io.config import ConfigError, parse_tool_args
 from navsim_io.geometry import box_corners
 from navsim_io.logs import read_log
+from navsim_io.paths import logs_dir, sensor_blobs_dir
 from navsim_io.sensors import CameraCalibration, project_points, read_jpeg, read_pcd
 
 DEFAULTS = {"data": None, "split": "test", "log": None, "frames": 4, "stride": 8, "out": "exp/synthetic_frames",
@@ -72,13 +74,13 @@ def draw_bev(points: np.ndarray, frame: dict, size: int = 512, extent: float = 3
         corners = to_px(box_corners(box[0], box[1], box[6], box[3], box[4]))
         cv2.polylines(bev, [np.round(corners).astype(np.int32)], True, CATEGORY_BGR.get(str(name), (255, 255, 255)),
                       1, cv2.LINE_AA)
-    ego = to_px(box_corners(1.461, 0.0, 0.0, 5.176, 2.297))
+    ego = to_px(box_corners(vehicle.REAR_AXLE_TO_CENTER, 0.0, 0.0, vehicle.LENGTH, vehicle.WIDTH))
     cv2.fillPoly(bev, [np.round(ego).astype(np.int32)], (60, 220, 60))
     return bev
 
 
 def render_frame(data_root: Path, split: str, frame: dict) -> np.ndarray:
-    blobs = data_root / "sensor_blobs" / split
+    blobs = sensor_blobs_dir(data_root, split)
     cams = [draw_camera(read_jpeg(blobs / frame["cams"][c]["data_path"]), frame["cams"][c], frame)
             for c in ("CAM_L0", "CAM_F0", "CAM_R0")]
     strip = np.hstack(cams)
@@ -99,18 +101,18 @@ def render_frame(data_root: Path, split: str, frame: dict) -> np.ndarray:
     return canvas
 
 
-def main(argv=None) -> None:
+def run(argv) -> int:
     cfg = parse_tool_args(argv, DEFAULTS, __doc__)
     if cfg["data"] is None:
         from navsim_io.synthetic import ensure_dataset
         data_root = ensure_dataset(preset=cfg["preset"])
     else:
         data_root = Path(cfg["data"])
-    logs = sorted((data_root / "navsim_logs" / cfg["split"]).glob("*.pkl"))
+    logs = sorted(logs_dir(data_root, cfg["split"]).glob("*.pkl"))
     if cfg["log"]:
         logs = [p for p in logs if p.stem == cfg["log"]]
     if not logs:
-        raise SystemExit(f"no logs in {data_root / 'navsim_logs' / cfg['split']}")
+        raise ConfigError(f"no logs in {logs_dir(data_root, cfg['split'])}")
     out = Path(cfg["out"])
     out.mkdir(parents=True, exist_ok=True)
     frames = read_log(logs[0])
@@ -119,7 +121,12 @@ def main(argv=None) -> None:
         path = out / f"{logs[0].stem}_{index:03d}.png"
         cv2.imwrite(str(path), render_frame(data_root, cfg["split"], frames[index]))
         print(path)
+    return 0
+
+
+def main(argv=None) -> int:
+    return run_command(lambda: run(argv), on_interrupt="rerun the same command")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    raise SystemExit(main())

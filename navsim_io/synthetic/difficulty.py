@@ -11,6 +11,7 @@ from pathlib import Path
 
 from navsim_io.agents_basic import ConstantVelocityAgent
 from navsim_io.parallel import pool_context
+from navsim_io.paths import logs_dir, sensor_blobs_dir
 from navsim_io.pdm.world_builder import build_world
 from navsim_io.pdm.scorer import score_proposals
 from navsim_io.scene import SceneFilter, SceneLoader
@@ -24,7 +25,7 @@ def _log_scores(args: tuple[str, str, str, list[str], int, int]) -> dict[str, fl
     root = Path(root)
     scene_filter = SceneFilter(num_history_frames=num_history, num_future_frames=num_future, frame_interval=1,
                                log_names=[log_name], tokens=tokens)
-    loader = SceneLoader(root / "navsim_logs" / split, root / "sensor_blobs" / split, scene_filter,
+    loader = SceneLoader(logs_dir(root, split), sensor_blobs_dir(root, split), scene_filter,
                          maps_root=root / "maps")
     agent = ConstantVelocityAgent()
     out: dict[str, float | None] = {}

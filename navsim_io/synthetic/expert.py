@@ -21,16 +21,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from navsim_io import vehicle
 from navsim_io.synthetic import polyline as pl
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import Town
 from navsim_io.synthetic.traffic import AgentState, idm_acceleration, lead_on_path, red_light_gap
 
-EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 5.176, 2.297, 1.777  # nuPlan's Chrysler Pacifica
-REAR_AXLE_TO_CENTER = 1.461
+EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = vehicle.LENGTH, vehicle.WIDTH, vehicle.HEIGHT  # nuPlan's Chrysler Pacifica
+REAR_AXLE_TO_CENTER = vehicle.REAR_AXLE_TO_CENTER
 TURN_WEIGHTS = {"straight": 0.4, "left": 0.28, "right": 0.32}
 LANE_CHANGE_S = 4.0
-FRONT_LENGTH = REAR_AXLE_TO_CENTER + EGO_LENGTH / 2  # rear axle -> front bumper
+FRONT_LENGTH = vehicle.FRONT_LENGTH  # rear axle -> front bumper
 CURVE_LAT_ACC = 2.0        # m/s^2 on open-road curves
 TURN_LAT_ACC = 1.4         # m/s^2 on junction connectors (tight turns)
 TTC_HORIZON_S = 1.2        # the straight-ahead projection kept clear (NAVSIM's TTC looks 1 s ahead)

@@ -30,6 +30,7 @@ from navsim_io.geometry import absolute_to_relative_se2, rotate_vectors
 from navsim_io.logs import CAMERA_CHANNELS, LIDAR_CHANNEL, link_frames, make_frame, write_log
 from navsim_io.maps.writer import write_maps_root
 from navsim_io.parallel import pool_context
+from navsim_io.paths import logs_dir, sensor_blobs_dir
 from navsim_io.scene import SceneFilter
 from navsim_io.fileio import atomic_write
 from navsim_io.sensors import write_jpeg, write_pcd
@@ -124,7 +125,7 @@ def generate_log(job: LogJob) -> dict:
     trace = simulate_log(town, rng, preset.frames_per_log, lambda kind, i: token16(job.seed, job.log_name, kind, i),
                          preset.traffic)
     out = Path(job.out)
-    blobs = out / "sensor_blobs" / job.split / job.log_name
+    blobs = sensor_blobs_dir(out, job.split) / job.log_name
     route = [str(g) for g in trace.route]
     scene_token = token16(job.seed, job.log_name, "scene")
     frames, summary_frames = [], []
@@ -152,7 +153,7 @@ def generate_log(job: LogJob) -> dict:
                                "velocity": [float(v) for v in state.ego_velocity], "command": int(command),
                                **state.flags})
     link_frames(frames)
-    write_log(out / "navsim_logs" / job.split / f"{job.log_name}.pkl", frames)
+    write_log(logs_dir(out, job.split) / f"{job.log_name}.pkl", frames)
     return {"log_name": job.log_name, "split": job.split, "role": job.role, "location": job.location,
             "frames": summary_frames}
 
