@@ -9,7 +9,7 @@ Two more things every tool and reader of the project shares:
 * `load_yaml` is the one place a YAML file is parsed (tool configs here, NAVSIM split files in `navsim_io.splits`):
   plain YAML only (a tag such as `!!python/object/apply:` is refused, never executed), no repeated keys, and every
   problem is reported with the file and line.
-* `validate_options` (declarative) and `require_positive_int` and friends (one key at a time) check the sizes,
+* `validate_options` (a declarative spec: key -> positive_int, fraction, bool, ...) checks the sizes,
   counts, fractions and flags of a tool's config, so that `workers=four` or `batch_size=0` is refused with the key
   named, once, instead of each tool hand-rolling checks or failing somewhere later.
 """
@@ -299,7 +299,7 @@ def parse_tool_args(argv: list[str] | None, defaults: Mapping, description: str,
 # ----------------------------------------------------------------------------------------------------- option checks
 # One implementation of "this key is a size / count / fraction / flag" for every tool. A check returns the value
 # normalised (an integral float such as 1e4 becomes the int 10000, an int given for a float becomes a float) and
-# `require_*` / `validate_options` write it back into the config, so the tool reads a clean value.
+# `validate_options` writes it back into the config, so the tool reads a clean value.
 
 def _shown(value) -> str:
     text = repr(value)
@@ -388,36 +388,6 @@ def _require(config, key, kind: str, optional: bool, source: str | None):
     name = f"{source + ': ' if source else ''}option '{key}'"
     node[last] = OPTION_KINDS[kind](node[last], name, optional)
     return node[last]
-
-
-def require_positive_int(config: Mapping, key: str, *, optional: bool = False, source: str | None = None):
-    """config[key] (dotted) as an int >= 1, written back; ConfigError naming the key otherwise."""
-    return _require(config, key, "positive_int", optional, source)
-
-
-def require_non_negative_int(config: Mapping, key: str, *, optional: bool = False, source: str | None = None):
-    """config[key] (dotted) as an int >= 0, written back; ConfigError naming the key otherwise."""
-    return _require(config, key, "non_negative_int", optional, source)
-
-
-def require_positive_float(config: Mapping, key: str, *, optional: bool = False, source: str | None = None):
-    """config[key] (dotted) as a finite float > 0, written back; ConfigError naming the key otherwise."""
-    return _require(config, key, "positive_float", optional, source)
-
-
-def require_non_negative_float(config: Mapping, key: str, *, optional: bool = False, source: str | None = None):
-    """config[key] (dotted) as a finite float >= 0, written back; ConfigError naming the key otherwise."""
-    return _require(config, key, "non_negative_float", optional, source)
-
-
-def require_fraction(config: Mapping, key: str, *, optional: bool = False, source: str | None = None):
-    """config[key] (dotted) as a float in [0, 1], written back; ConfigError naming the key otherwise."""
-    return _require(config, key, "fraction", optional, source)
-
-
-def require_bool(config: Mapping, key: str, *, optional: bool = False, source: str | None = None):
-    """config[key] (dotted) as true/false; ConfigError naming the key otherwise."""
-    return _require(config, key, "bool", optional, source)
 
 
 def validate_options(config: Mapping, spec: Mapping[str, str], source: str | None = None) -> Mapping:

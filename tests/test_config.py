@@ -9,12 +9,6 @@ from navsim_io.config import (
     load_yaml,
     parse_tool_args,
     read_yaml,
-    require_bool,
-    require_fraction,
-    require_non_negative_float,
-    require_non_negative_int,
-    require_positive_float,
-    require_positive_int,
     validate_options,
 )
 
@@ -109,24 +103,25 @@ def test_override_with_a_python_tag_is_refused():
 def test_option_checks_normalise_and_name_the_key():
     config = {"workers": 2.0, "n": np.int64(3), "lr": 1, "frac": 0, "flag": np.bool_(True), "opt": None,
               "train": {"batch_size": 1e3}}
-    assert require_positive_int(config, "workers") == 2 and type(config["workers"]) is int
-    assert require_non_negative_int(config, "n") == 3 and type(config["n"]) is int
-    assert require_positive_float(config, "lr") == 1.0 and type(config["lr"]) is float
-    assert require_fraction(config, "frac") == 0.0 and require_non_negative_float(config, "frac") == 0.0
-    assert require_bool(config, "flag") is True
-    assert require_positive_int(config, "opt", optional=True) is None
-    assert validate_options(config, {"train.batch_size": "positive_int"}) is config
+    assert validate_options(config, {"workers": "positive_int", "n": "non_negative_int", "lr": "positive_float",
+                                     "frac": "fraction", "flag": "bool", "opt": "positive_int?",
+                                     "train.batch_size": "positive_int"}) is config
+    assert config["workers"] == 2 and type(config["workers"]) is int
+    assert config["n"] == 3 and type(config["n"]) is int
+    assert config["lr"] == 1.0 and type(config["lr"]) is float
+    assert config["frac"] == 0.0 and validate_options(config, {"frac": "non_negative_float"})["frac"] == 0.0
+    assert config["flag"] is True and config["opt"] is None
     assert config["train"]["batch_size"] == 1000 and type(config["train"]["batch_size"]) is int
-    for key, check, message in (
-            ("opt", require_positive_int, "option 'opt' must be an integer >= 1, got NoneType None"),
-            ("flag", require_positive_int, "option 'flag' must be an integer >= 1, got bool True"),
-            ("frac", require_positive_float, "option 'frac' must be a finite number > 0, got float 0.0"),
-            ("lr", require_bool, "option 'lr' must be true or false, got float 1.0"),
-            ("missing", require_positive_int, "unknown config key 'missing'")):
+    for key, kind, message in (
+            ("opt", "positive_int", "option 'opt' must be an integer >= 1, got NoneType None"),
+            ("flag", "positive_int", "option 'flag' must be an integer >= 1, got bool True"),
+            ("frac", "positive_float", "option 'frac' must be a finite number > 0, got float 0.0"),
+            ("lr", "bool", "option 'lr' must be true or false, got float 1.0"),
+            ("missing", "positive_int", "unknown config key 'missing'")):
         with pytest.raises(ConfigError, match=re.escape(message)):
-            check(config, key)
+            validate_options(config, {key: kind})
     with pytest.raises(ConfigError, match=re.escape("agent.yaml: option 'workers' must be an integer >= 1, got int 0")):
-        require_positive_int({"workers": 0}, "workers", source="agent.yaml")
+        validate_options({"workers": 0}, {"workers": "positive_int"}, source="agent.yaml")
     with pytest.raises(ConfigError, match="option 'train.batch_size' must be an integer >= 1"):
         validate_options({"train": {"batch_size": "big"}}, {"train.batch_size": "positive_int?"})
     with pytest.raises(ValueError, match="unknown kind 'positive'"):
