@@ -20,7 +20,7 @@ from typing import Any, Mapping
 
 from navsim_io.config import ConfigError, dump_config
 from navsim_io.paths import DatasetPaths
-from navsim_io.provenance import package_versions, run_stamp
+from navsim_io.provenance import run_stamp
 from navsim_io.fileio import atomic_write_bytes
 
 # The model side of the stack, on top of the evaluator's stamp packages (navsim_io never imports torch, so it does
@@ -31,11 +31,6 @@ MODEL_PACKAGES = ("torch", "torchvision", "timm", "einops", "opencv-python-headl
 def experiment_root() -> Path:
     """`$NAVSIM_EXP_ROOT` if set, else `<repo>/exp` (navsim_io.paths' rule)."""
     return DatasetPaths.resolve(split="").exp_root
-
-
-def all_package_versions() -> dict[str, str]:
-    """The evaluator's stamp versions plus the torch stack."""
-    return package_versions(MODEL_PACKAGES)
 
 
 def run_metadata(metric_version: str | None = None, **extra: Any) -> dict[str, Any]:

@@ -72,3 +72,38 @@ def test_human_filter_sets_agent_to_one_where_human_is_zero():
     human = {"a": np.array([0.0]), "b": np.array([0.0]), "c": np.array([0.5])}
     metrics_v2.apply_human_filter(sub, human, ("a", "b", "c"))
     assert sub == {"a": np.array([1.0]), "b": np.array([1.0]), "c": np.array([0.0])}
+
+
+def _red_connector_world(connector_start_x: float):
+    """Straight road along +x, ego at the origin at 8 m/s; the route's lane connector from `connector_start_x`
+    to x = 40 is red."""
+    from navsim_io.pdm.scenario import parse_scenario
+
+    def box(x0, x1):
+        return [[x0, -1.75], [x1, -1.75], [x1, 1.75], [x0, 1.75]]
+
+    data = {
+        "ego": {"x": 0.0, "y": 0.0, "heading": 0.0, "vx": 8.0, "vy": 0.0, "ax": 0.0, "ay": 0.0},
+        "candidate": [[4.0 * (k + 1), 0.0, 0.0] for k in range(8)],
+        "map": {"polygons": [{"id": "rb", "layer": "roadblock", "coords": box(-50.0, 150.0)},
+                             {"id": "lane_0", "layer": "lane", "coords": box(-50.0, connector_start_x)},
+                             {"id": "lc_1", "layer": "lane_connector", "coords": box(connector_start_x, 40.0)},
+                             {"id": "lane_2", "layer": "lane", "coords": box(40.0, 150.0)}],
+                "centerline": [[x, 0.0, 0.0] for x in range(-50, 151)],
+                "route_lane_ids": ["lane_0", "lc_1", "lane_2"], "speed_limit_mps": 10.0},
+        "traffic_lights": [{"lane_connector_id": "lc_1", "status": "RED"}],
+    }
+    return parse_scenario(data, "red_connector.json", metric="v2").world
+
+
+def test_pdm_closed_ignores_a_red_light_whose_connector_already_holds_the_ego():
+    """NAVSIM puts a red light into collided_track_ids when the ego footprint lies entirely within its lane
+    connector at t = 0, and the leading-object search skips those: PDM-Closed drives on instead of braking for
+    the light it is already past. With the connector ahead it stops before it. (v1.1's internal scoring, which
+    has no traffic-light term: under v2 every proposal already inside a red connector has TLC 0.)"""
+    from navsim_io.pdm.closed_planner import plan
+
+    ahead, _ = plan(_red_connector_world(25.0), "v1.1")
+    inside, _ = plan(_red_connector_world(-5.0), "v1.1")  # the ego box spans x -1.1 .. 4.05: inside the connector
+    assert ahead[-1, 0] + 4.049 < 25.0  # stopped with its front bumper before the connector
+    assert inside[-1, 0] > 35.0  # drove on at about the target speed

@@ -141,13 +141,6 @@ class PlannerObservation:
         self.collided = np.asarray(shapely.intersects(objects[0], footprint), dtype=bool)
         self.red_collided = np.array([footprint.within(p) for p in self.red_polygons], dtype=bool)
 
-    def step_map(self, time_idx: int) -> int:
-        return time_idx // OBSERVATION_SAMPLE_RES
-
-    def polygons(self, map_idx: int) -> np.ndarray:
-        """Shapely polygons of objects then red lights at one forecast map."""
-        return self.map_polygons[map_idx]
-
     def scoring_observation(self) -> Observation:
         """The forecast as a per-10 Hz-step `Observation` (52 steps) for the PDM scorer's NC and TTC."""
         steps = np.arange(NUM_TRAJECTORY_STEPS + OBSERVATION_SAMPLE_RES) // OBSERVATION_SAMPLE_RES
@@ -172,7 +165,9 @@ class ProposalGenerator:
         self.velocity = np.zeros((num, NUM_TRAJECTORY_STEPS + 1))
         self.leading = np.zeros((num, NUM_TRAJECTORY_STEPS + 1, 3))  # progress, velocity, rear length
         self.corridor_table = None  # built at the first unroll, once the starting progress is known
-        self.ignored = np.concatenate([observation.collided, np.zeros(len(observation.red_tokens), bool)])
+        # NAVSIM's collided_track_ids: objects touching the ego at t = 0, and red lights whose connector already
+        # holds the whole ego; the leading-object search skips both.
+        self.ignored = np.concatenate([observation.collided, observation.red_collided])
         # The lateral paths are offsets of one centerline: same number of poses, so they stack into tables.
         self.progress_table = np.stack([p.progress for p in paths])
         self.pose_table = np.stack([p.poses for p in paths])

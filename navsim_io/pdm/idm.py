@@ -23,11 +23,3 @@ def target_velocities(speed_limit_mps: float | None) -> np.ndarray:
     return SPEED_LIMIT_FRACTIONS * base
 
 
-def idm_step(progress, velocity, lead_progress, lead_velocity, lead_rear_length, target_velocity, dt: float):
-    """One Euler step of IDM for arrays of proposals -> (next progress, next velocity)."""
-    s_star = (MIN_GAP_TO_LEAD_AGENT + velocity * HEADWAY_TIME
-              + velocity * (velocity - lead_velocity) / _COMFORT_TERM)
-    gap = np.maximum(lead_progress - progress - lead_rear_length, MIN_GAP_TO_LEAD_AGENT)
-    accel = ACCEL_MAX * (1.0 - (velocity / target_velocity) ** ACCELERATION_EXPONENT - (s_star / gap) ** 2)
-    accel = np.minimum(np.maximum(accel, -DECEL_MAX), ACCEL_MAX)  # np.clip, without its per-call overhead
-    return progress + dt * velocity, velocity + dt * accel

@@ -480,7 +480,3 @@ class MetricCache:
         atomic_write_bytes(self.root / INFO_FILE, text.encode())
 
 
-def missing_tokens(cache: MetricCache, tokens: Iterable[str]) -> list[str]:
-    """Tokens that need (re)building: absent, unreadable, of another version or metric, or (when the cache knows
-    its sources) built from a log or map file that has changed since."""
-    return [t for t in tokens if not cache.is_current(t)]

@@ -35,7 +35,3 @@ def convex_intersects(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ~_separated(axes, a, b)
 
 
-def bounding_radius(poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(centre (..., 2), radius (...)) of a circle around each polygon (vertex mean, max vertex distance)."""
-    centre = poly.mean(axis=-2)
-    return centre, np.linalg.norm(poly - centre[..., None, :], axis=-1).max(-1)

@@ -98,10 +98,6 @@ def apply_rules(values: Any, rules: Mapping[str, Rule], source: str = "") -> dic
     return {key: rule(_lookup(values, key), f"{source}option '{key}'") for key, rule in rules.items()}
 
 
-def _preset_values(preset: "Preset") -> dict[str, Any]:
-    return {f.name: getattr(preset, f.name) for f in fields(preset)}
-
-
 @dataclass(frozen=True)
 class Preset:
     name: str
