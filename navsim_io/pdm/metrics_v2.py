@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import shapely
+from numba import njit
 
 from navsim_io.pdm import ego
 from navsim_io.pdm.comfort import is_comfortable
@@ -72,18 +73,28 @@ def traffic_light_compliance(coords: np.ndarray, red_lights: list) -> np.ndarray
     return scores
 
 
+@njit(cache=True)
+def _has_long_run(exceeds: np.ndarray, evaluated: np.ndarray, steps: int) -> np.ndarray:
+    """Per row: some `steps` consecutive evaluated steps all exceed (unevaluated steps neither count nor reset)."""
+    out = np.zeros(exceeds.shape[0], dtype=np.bool_)
+    for p in range(exceeds.shape[0]):
+        run = 0
+        for t in range(exceeds.shape[1]):
+            if evaluated[p, t]:
+                run = run + 1 if exceeds[p, t] else 0
+                if run >= steps:
+                    out[p] = True
+                    break
+    return out
+
+
 def lane_keeping(coords: np.ndarray, areas, centerline: shapely.LineString) -> np.ndarray:
     """LK: 0 once the centre is > 0.5 m from the centerline for 20 consecutive non-intersection steps."""
     centre = coords[:, :, ego.CENTER]
     shapely.prepare(centerline)
-    exceeds_all = ~shapely.dwithin(centerline, shapely.points(centre), LANE_KEEPING_DEVIATION_M)
-    counter = np.zeros(coords.shape[0], dtype=np.int64)
-    failed = np.zeros(coords.shape[0], dtype=bool)
-    for t in range(coords.shape[1]):
-        evaluated = ~areas.center_in_intersection[:, t]
-        exceeds = exceeds_all[:, t]
-        counter = np.where(evaluated, np.where(exceeds, counter + 1, 0), counter)
-        failed |= counter >= LANE_KEEPING_STEPS
+    exceeds = ~shapely.dwithin(centerline, shapely.points(centre), LANE_KEEPING_DEVIATION_M)
+    failed = _has_long_run(np.ascontiguousarray(exceeds), np.ascontiguousarray(~areas.center_in_intersection),
+                           LANE_KEEPING_STEPS)
     return np.where(failed, 0.0, 1.0)
 
 
