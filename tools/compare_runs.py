@@ -25,10 +25,10 @@ DEFAULTS = {
     "reference": None,  # the agent every other one is compared with (paired per token)
     "metric": "v1.1",
     "resamples": 10000,
-    "confidence_seed": 0,
+    "bootstrap_seed": 0,  # numpy seed of the bootstrap resampling
     "out": None,  # optional JSON report
 }
-CHECKS = {"resamples": "positive_int", "confidence_seed": "non_negative_int"}
+CHECKS = {"resamples": "positive_int", "bootstrap_seed": "non_negative_int"}
 
 
 def run(argv: list[str] | None) -> int:
@@ -41,7 +41,7 @@ def run(argv: list[str] | None) -> int:
     if missing:
         raise ConfigError(f"runs: score CSV(s) not found: {missing}")
     try:
-        report = compare_score_files(runs, cfg["metric"], cfg["reference"], cfg["resamples"], cfg["confidence_seed"])
+        report = compare_score_files(runs, cfg["metric"], cfg["reference"], cfg["resamples"], cfg["bootstrap_seed"])
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     print(comparison_table(report))

@@ -107,6 +107,7 @@ def block_bfs(start, targets: set[str], forward: bool, max_depth: int) -> list |
     path's copy of a block, but only two orders of it matter, the order of first copies (which target is popped
     first) and of last copies (whose parent entry is written last), so each level is kept as those two lists.
     """
+    edges = "outgoing_edges" if forward else "incoming_edges"
     first, last = [start], [start]
     parents: dict = {(start.id, 1): None}
     depth = 1
@@ -118,13 +119,12 @@ def block_bfs(start, targets: set[str], forward: bool, max_depth: int) -> list |
                 path.append(parents[(path[-1].id, depth)])
                 depth -= 1
             return path[::-1]
-        neighbours = (lambda b: b.outgoing_edges) if forward else (lambda b: b.incoming_edges)
         next_last = []
         for block in last:
-            for nxt in neighbours(block):
+            for nxt in getattr(block, edges):
                 parents[(nxt.id, depth + 1)] = block
                 next_last.append(nxt)
-        first = _dedup([nxt for block in first for nxt in neighbours(block)], keep_last=False)
+        first = _dedup([nxt for block in first for nxt in getattr(block, edges)], keep_last=False)
         last = _dedup(next_last, keep_last=True)
         if not first:
             return None
