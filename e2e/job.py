@@ -5,11 +5,16 @@ comparison table. tools/train_e2e.py parses the command line into the config `de
 Steps (each reuses finished work when rerun with the same name):
   1. the dataset: with no data paths, the synthetic NAVSIM-format dataset (generated on first use);
   2. the feature cache of the train split (<exp_root>/training_cache/<dataset id>, reused per builder settings);
-  3. training of the agent in `agent:` with the `train:` settings (checkpoints/last.pt every epoch, best.pt by val
-     loss; logs/epochs.csv); validation on every `val_every_nth_log`-th log of the train split;
-  4. the baselines: constant velocity, standing still, and the ego-status MLP (trained here too, quickly);
-  5. the PDM score (metric v1.1 by default) of every agent on the test split, one CSV per agent (NAVSIM columns),
-     and a comparison table (comparison.txt / comparison.json);
+  3. training of the agent in `agent:` with the `train:` settings (checkpoints/last.pt every epoch, best.pt by
+     `train.monitor`; logs/epochs.csv); validation loss on every `val_every_nth_log`-th log of the train split and
+     the PDM score of the `val_split` scenes after every epoch (`val_pdms`); a planner over a trajectory
+     vocabulary gets its anchors fitted on the training scenes first, and, with PDM-aware scoring, every anchor's
+     PDM sub-scores in every training scene;
+  4. the baselines: the matched TransFuser (the agent's own encoder configuration, TransFuser's planning head,
+     the same `train:` budget), the ego-status MLP, constant velocity and standing still; learned baselines
+     train with the agent's `train.seed`;
+  5. the PDM score (metric v1.1 by default) of every agent on the validation and the test split, one CSV per agent
+     and split (NAVSIM columns), and comparison tables (comparison.txt / comparison.json);
   6. a report page of the best and worst test tokens of the trained agent (renders/report.png).
 All outputs go to <exp_root>/<name>/ (exp_root: NAVSIM_EXP_ROOT or <repo>/exp).
 """
@@ -23,20 +28,44 @@ from pathlib import Path
 import torch
 from torch.utils.data import Subset
 
-from e2e.agents import build_agent, resolved_agent_config
+from e2e.agents import agent_section, build_agent, resolved_agent_config
+from e2e.anchor_targets import WithAnchorScores, load_or_score, training_trajectories
+from e2e.anchors import fit_anchors
 from e2e.checkpoints import load_checkpoint, load_model_state
 from e2e.data import Dataset, collate, feature_cache_root
 from e2e.experiment import Experiment, experiment_root
 from e2e.render import render_report, select_best_worst
 from e2e.runtime import dist_info, init_runtime, seed_everything
 from e2e.training import TRAIN_DEFAULTS, fit, train_config
+from e2e.validation_score import ValidationPDMScore
 from navsim_io.agents_basic import build_agent as build_basic_agent
-from navsim_io.config import ConfigError, dump_config, merge
+from navsim_io.config import ConfigError, dump_config, merge, parse_tool_args, read_yaml
 from navsim_io.dataset import SPLIT_DEFAULTS, merged_sensor_config, open_split, resolve_paths
 from navsim_io.pdm.cache_builder import prepare_cache
 from navsim_io.pdm.evaluation import evaluate
 from navsim_io.pdm.outputs import drop_stale_results
 from navsim_io.pdm.summary import summary_table
+
+
+EMBEDDED_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "demo_e2e_cpu.yaml"
+
+
+def job_config(argv: list[str], doc: str | None = None) -> dict:
+    """The resolved config of a command line: `config=` takes an agent YAML (configs/*.yaml: `agent: <name>`,
+    model keys, optional `train:`; default the embedded CPU config) or a full config.yaml saved by an earlier run
+    (`agent:` a mapping); `key=value` overrides apply on top (`doc` is the tool's --help text)."""
+    sources = [a.split("=", 1)[1] for a in argv if a.startswith("config=")]
+    rest = [a for a in argv if not a.startswith("config=")]
+    if len(sources) > 1:
+        raise ConfigError(f"give at most one config= (got {sources})")
+    source = sources[0] if sources else str(EMBEDDED_CONFIG)
+    loaded = read_yaml(source)
+    agent_section(loaded, source)  # checks that `agent:` is a name or a saved agent section
+    if isinstance(loaded["agent"], dict):  # a saved tool config: the embedded defaults, then the file
+        base = merge(defaults(read_yaml(EMBEDDED_CONFIG)), loaded, strict=False, source=source)
+    else:
+        base = defaults(loaded)
+    return parse_tool_args(rest, base, doc)
 
 
 def defaults(agent_yaml: dict) -> dict:
@@ -56,6 +85,7 @@ def defaults(agent_yaml: dict) -> dict:
         "maps_root": None,
         "splits_dir": None,
         "train_split": "navtrain",
+        "val_split": "navval",  # PDM-scored after every epoch and at the end; every choice is made on it; null = none
         "test_split": "navtest",
         "val_every_nth_log": 5,  # validation = every n-th log of the train split; 0 = no validation
         "max_train_scenes": None,
@@ -65,6 +95,9 @@ def defaults(agent_yaml: dict) -> dict:
         "agent": resolved_agent_config(agent_yaml),
         "train": train,
         "baselines": {
+            # TransFuser with the agent's `encoder:` section (a demo_e2e agent) and its `train:` section: only the
+            # planning head differs; `overrides` are TransFuser keys on top (e.g. its loss weights)
+            "transfuser": {"enabled": True, "overrides": {}},
             "constant_velocity": True,
             "stand_still": True,  # all-zero poses: the floor a learned planner must clear
             "ego_mlp": {
@@ -90,6 +123,56 @@ def split_config(cfg: dict, split: str, max_scenes) -> dict:
     return {**SPLIT_DEFAULTS, "split": split, "max_scenes": max_scenes, "workers": cfg["workers"],
             "progress": cfg["progress"], "metric": cfg["eval"]["metric"], "metric_cache": cfg["eval"]["metric_cache"],
             **{k: cfg[k] for k in ("data_root", "maps_root", "exp_root", "splits_dir")}}
+
+
+def prepare_vocabulary(cfg: dict, agent, dataset, train_idx: list[int], val_idx: list[int], seed: int,
+                       cache_dir: Path, info) -> tuple:
+    """Anchors fitted on the training scenes (installed in the agent) and, with PDM-aware scoring, the datasets
+    completed with every anchor's sub-scores (the train split's metric cache is built as the evaluator builds it;
+    under torchrun rank 0 builds and scores, the others read). Returns (train set, val set or None)."""
+    request = agent.vocabulary_request()
+    anchors = fit_anchors(training_trajectories(dataset, train_idx), request["num_anchors"], seed)
+    agent.set_anchors(torch.from_numpy(anchors))
+    metric = request["pdm_metric"]
+    if metric is None:
+        return Subset(dataset, train_idx), Subset(dataset, val_idx) if val_idx else None
+    split_cfg = {**split_config(cfg, cfg["train_split"], cfg["max_train_scenes"]), "metric": metric,
+                 "metric_cache": None}
+    paths = resolve_paths(split_cfg)
+    spec, loader = open_split(split_cfg, paths)
+    for turn in ("main", "others"):
+        if (turn == "main") == info.is_main:
+            t0 = time.perf_counter()
+            cache, _ = prepare_cache(split_cfg, paths, spec, loader)
+            scores = load_or_score(cache_dir / "anchor_scores", cache, dataset.tokens, anchors, metric,
+                                   workers=int(cfg["workers"]), progress=bool(cfg["progress"]) and info.is_main)
+            if info.is_main:
+                print(f"[{agent.name()}] {len(anchors)} anchors, PDM {metric} sub-scores of {len(scores.tokens)} "
+                      f"scenes ({len(scores.failed)} failed) in {time.perf_counter() - t0:.0f} s", flush=True)
+        if info.enabled:
+            torch.distributed.barrier()
+    tokens = dataset.tokens
+    train_set = WithAnchorScores(dataset, train_idx, tokens, scores)
+    val_set = WithAnchorScores(dataset, val_idx, tokens, scores) if val_idx else None
+    dropped = train_set.dropped + (val_set.dropped if val_set else [])
+    if dropped and info.is_main:
+        print(f"[{agent.name()}] {len(dropped)} scenes left out of training: no PDM scores "
+              f"(e.g. {dropped[0]}: {scores.failed.get(dropped[0], 'not in the metric cache')})", flush=True)
+    return train_set, val_set
+
+
+def validation_scorer(cfg: dict, agent, cache_dir: Path, info) -> ValidationPDMScore | None:
+    """The `val_split` PDM score hook of `fit` (None without a validation split); rank 0 alone scores."""
+    if not cfg["val_split"] or not info.is_main:
+        return None
+    split_cfg = split_config(cfg, cfg["val_split"], None)
+    split_cfg["metric_cache"] = None
+    paths = resolve_paths(split_cfg)
+    spec, loader = open_split(split_cfg, paths, agent.get_sensor_config())
+    dataset = Dataset(loader, agent.get_feature_builders(), agent.get_target_builders(), cache_path=cache_dir,
+                      workers=int(cfg["workers"]), progress=bool(cfg["progress"]))
+    cache, _ = prepare_cache(split_cfg, paths, spec, loader)
+    return ValidationPDMScore(dataset, dataset.tokens, cache, cfg["eval"]["metric"])
 
 
 def train_agent(cfg: dict, agent_cfg: dict, train_cfg: dict, experiment: Experiment,
@@ -122,12 +205,18 @@ def train_agent(cfg: dict, agent_cfg: dict, train_cfg: dict, experiment: Experim
     if info.is_main:
         print(f"[{agent.name()}] {len(train_idx)} train / {len(val_idx)} val scenes ({len(val_logs)} of "
               f"{len(logs)} logs held out), feature cache {cache} ({cache_s:.0f} s)", flush=True)
+    if agent.vocabulary_request():
+        train_set, val_set = prepare_vocabulary(cfg, agent, dataset, train_idx, val_idx, int(train_cfg["seed"]),
+                                                cache, info)
+    else:
+        train_set, val_set = Subset(dataset, train_idx), Subset(dataset, val_idx) if val_idx else None
     config = {"agent": agent_cfg, "train": train_cfg,
-              "data": {k: cfg[k] for k in ("data_root", "train_split", "val_every_nth_log", "max_train_scenes")}}
+              "data": {k: cfg[k] for k in ("data_root", "train_split", "val_split", "val_every_nth_log",
+                                           "max_train_scenes")}}
     if own_dir and info.is_main:
         experiment.prepare(config)
-    result = fit(agent, Subset(dataset, train_idx), Subset(dataset, val_idx) if val_idx else None, experiment,
-                 config, collate_fn=collate)
+    result = fit(agent, train_set, val_set, experiment, config, collate_fn=collate,
+                 epoch_metrics=validation_scorer(cfg, agent, cache, info))
     chosen = experiment.best_checkpoint if cfg["eval"]["checkpoint"] == "best" and result.best_checkpoint \
         else experiment.last_checkpoint
     state = load_checkpoint(chosen, map_location=device)
@@ -141,21 +230,53 @@ def train_agent(cfg: dict, agent_cfg: dict, train_cfg: dict, experiment: Experim
                    "final_val_loss": epochs[-1].get("val_loss") if epochs else None}
 
 
-def evaluate_agents(cfg: dict, agents: list, weights: dict, experiment: Experiment) -> dict:
-    """PDM-score every agent on the test split through the evaluator; one output folder per agent.
+def evaluate_agents(cfg: dict, agents: list, weights: dict, experiment: Experiment, split: str,
+                    out_name: str) -> dict:
+    """PDM-score every agent on `split` through the evaluator; one output folder per agent under <run>/<out_name>.
 
     `weights`: agent name -> {checkpoint, epoch, step} of the learned agents (to keep resumed rows honest)."""
-    split_cfg = split_config(cfg, cfg["test_split"], cfg["eval"]["max_scenes"])
+    split_cfg = split_config(cfg, split, cfg["eval"]["max_scenes"])
+    if split != cfg["test_split"]:
+        split_cfg["metric_cache"] = None  # eval.metric_cache names the test split's cache
     paths = resolve_paths(split_cfg)
     spec, loader = open_split(split_cfg, paths, merged_sensor_config(a.get_sensor_config() for a in agents))
     cache, _ = prepare_cache(split_cfg, paths, spec, loader)
     results = {}
     for agent in agents:
-        out_dir = experiment.dir / "eval" / agent.name()
+        out_dir = experiment.dir / out_name / agent.name()
         drop_stale_results(out_dir, {"dataset": cache.dataset, "weights": weights.get(agent.name())})
         results[agent.name()] = evaluate(agent, loader.tokens, loader, cache, out_dir, metric=cfg["eval"]["metric"],
                                          workers=int(cfg["workers"]), config=cfg, progress=bool(cfg["progress"]))
     return {"results": results, "loader": loader}
+
+
+def matched_transfuser_config(cfg: dict) -> dict:
+    """TransFuser with the agent's encoder configuration (only the planning head differs) and the agent's
+    learning rate, plus `baselines.transfuser.overrides`."""
+    agent = cfg["agent"]
+    if "encoder" not in agent:
+        raise ConfigError(f"baselines.transfuser: agent '{agent['agent']}' has no encoder: section to match; "
+                          f"set baselines.transfuser.enabled=false")
+    encoder = {k: v for k, v in agent["encoder"].items() if k != "lr"}
+    return resolved_agent_config({"agent": "transfuser", **encoder, "lr": agent["lr"],
+                                  **cfg["baselines"]["transfuser"]["overrides"]})
+
+
+def train_baselines(cfg: dict, experiment: Experiment, timings: dict) -> list:
+    """The learned baselines (matched TransFuser, ego-MLP), each in <run>/baselines/<name>, seeded as the agent."""
+    seed = cfg["train"]["seed"]
+    plans = []
+    if cfg["baselines"]["transfuser"]["enabled"]:
+        plans.append(("transfuser", matched_transfuser_config(cfg), dict(cfg["train"])))
+    if cfg["baselines"]["ego_mlp"]["enabled"]:
+        mlp = cfg["baselines"]["ego_mlp"]
+        plans.append(("ego_mlp", mlp["agent"], {**mlp["train"], "seed": seed}))
+    trained = []
+    for name, agent_cfg, train_cfg in plans:
+        agent, timings[name] = train_agent(cfg, agent_cfg, train_cfg, Experiment(experiment.dir / "baselines" / name),
+                                           own_dir=True)
+        trained.append(agent)
+    return trained
 
 
 def run_job(cfg: dict) -> int:
@@ -169,14 +290,9 @@ def run_job(cfg: dict) -> int:
     timings: dict = {}
     agent_key = cfg["agent"]["agent"]
     agent, timings[agent_key] = train_agent(cfg, cfg["agent"], cfg["train"], experiment, own_dir=False)
-    agents, weights = [agent], {agent.name(): {"checkpoint": timings[agent_key]["checkpoint"],
-                                                **timings[agent_key]["weights"]}}
-    if cfg["baselines"]["ego_mlp"]["enabled"]:
-        mlp_cfg = cfg["baselines"]["ego_mlp"]
-        mlp, timings["ego_mlp"] = train_agent(cfg, mlp_cfg["agent"], mlp_cfg["train"],
-                                              Experiment(experiment.dir / "baselines" / "ego_mlp"), own_dir=True)
-        agents.append(mlp)
-        weights[mlp.name()] = {"checkpoint": timings["ego_mlp"]["checkpoint"], **timings["ego_mlp"]["weights"]}
+    agents = [agent, *train_baselines(cfg, experiment, timings)]
+    weights = {a.name(): {"checkpoint": timings[a.name()]["checkpoint"], **timings[a.name()]["weights"]}
+               for a in agents}
     agents += [build_basic_agent(name) for name in ("constant_velocity", "stand_still") if cfg["baselines"][name]]
     if torch.distributed.is_initialized():  # training is over; rank 0 evaluates alone
         torch.distributed.barrier()
@@ -184,26 +300,37 @@ def run_job(cfg: dict) -> int:
     if not info.is_main or not cfg["eval"]["enabled"]:
         return 0
     t_eval = time.perf_counter()
-    evaluated = evaluate_agents(cfg, agents, weights, experiment)
-    results = evaluated["results"]
+    splits = {"test": (cfg["test_split"], "eval")}
+    if cfg["val_split"]:
+        splits = {"val": (cfg["val_split"], f"eval_{cfg['val_split']}"), **splits}
+    evaluated = {role: evaluate_agents(cfg, agents, weights, experiment, split, out_name)
+                 for role, (split, out_name) in splits.items()}
+    results = evaluated["test"]["results"]
     timings["eval_seconds"] = round(time.perf_counter() - t_eval, 1)
-    table = summary_table(results)
+    tables = {role: summary_table(evaluated[role]["results"]) for role in evaluated}
     report = None
     if cfg["render"]["count"]:
         t_render = time.perf_counter()
         best, worst = select_best_worst(results[agent.name()].rows, int(cfg["render"]["count"]))
         selection = [("best", r["token"], r) for r in best] + [("worst", r["token"], r) for r in worst]
         if selection:
-            report = render_report(agent, evaluated["loader"], selection, experiment.subdir("renders"))
+            report = render_report(agent, evaluated["test"]["loader"], selection, experiment.subdir("renders"))
         timings["render_seconds"] = round(time.perf_counter() - t_render, 1)
     timings["total_seconds"] = round(time.perf_counter() - t0, 1)
-    summary = {"metric": cfg["eval"]["metric"], "test_split": cfg["test_split"],
+    summary = {"metric": cfg["eval"]["metric"], "test_split": cfg["test_split"], "val_split": cfg["val_split"],
+               "seed": cfg["train"]["seed"],
                "agents": {name: {"average": r.average, "counts": r.counts, "csv": str(r.csv_path)}
                           for name, r in results.items()},
                "timings": timings, "report": str(report) if report else None}
-    (experiment.dir / "comparison.txt").write_text(table + "\n")
+    if "val" in evaluated:
+        summary["val_agents"] = {name: {"average": r.average, "counts": r.counts, "csv": str(r.csv_path)}
+                                 for name, r in evaluated["val"]["results"].items()}
+    text = "\n\n".join(f"{role} split {splits[role][0]} (PDM score {cfg['eval']['metric']}):\n{table}"
+                         for role, table in tables.items())
+    (experiment.dir / "comparison.txt").write_text(text + "\n")
     (experiment.dir / "comparison.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
-    print(table)
+    print(text)
     print(f"timings: {json.dumps(timings)}")
-    print(f"outputs: {experiment.dir} (comparison.txt, eval/<agent>/pdm_score.csv, checkpoints/, logs/, renders/)")
+    print(f"outputs: {experiment.dir} (comparison.txt, eval/<agent>/pdm_score.csv, eval_<val split>/, checkpoints/, "
+          f"logs/, renders/)")
     return 0

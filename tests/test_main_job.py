@@ -38,7 +38,7 @@ def test_main_job_scores_every_agent_and_reuses_finished_work(tiny_world, capsys
     assert code == 0, out[-2000:]
     run_dir = root / "exp" / "tiny"
     table = json.loads((run_dir / "comparison.json").read_text())
-    assert set(table["agents"]) == {"demo_e2e", "ego_mlp", "constant_velocity", "stand_still"}
+    assert set(table["agents"]) == {"demo_e2e", "transfuser", "ego_mlp", "constant_velocity", "stand_still"}
     for agent, entry in table["agents"].items():
         assert (run_dir / "eval" / agent / "pdm_score.csv").is_file()
         assert 0.0 <= entry["average"]["score"] <= 1.0, (agent, entry)

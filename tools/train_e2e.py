@@ -16,34 +16,15 @@ All outputs go to <exp_root>/<name>/ (exp_root: NAVSIM_EXP_ROOT or <repo>/exp).
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 from demo_cli import run_command
-from e2e.agents import agent_section
 from e2e.experiment import experiment_root, safe_experiment_name
-from e2e.job import defaults, run_job
-from navsim_io.config import ConfigError, merge, parse_tool_args, read_yaml
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
-EMBEDDED_CONFIG = REPO_ROOT / "configs" / "demo_e2e_cpu.yaml"
-
+from e2e.job import job_config, run_job
+from navsim_io.config import ConfigError
 
 def parse_args(argv: list[str] | None) -> dict:
-    """`config=` takes an agent YAML (configs/*.yaml: `agent: <name>`, model keys, optional `train:`) or a full
-    config.yaml saved by an earlier run (`agent:` a mapping); `key=value` overrides apply on top."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    sources = [a.split("=", 1)[1] for a in argv if a.startswith("config=")]
-    rest = [a for a in argv if not a.startswith("config=")]
-    if len(sources) > 1:
-        raise ConfigError(f"give at most one config= (got {sources})")
-    source = sources[0] if sources else str(EMBEDDED_CONFIG)
-    loaded = read_yaml(source)
-    agent_section(loaded, source)  # checks that `agent:` is a name or a saved agent section
-    if isinstance(loaded["agent"], dict):  # a saved tool config: the embedded defaults, then the file
-        base = merge(defaults(read_yaml(EMBEDDED_CONFIG)), loaded, strict=False, source=source)
-    else:
-        base = defaults(loaded)
-    return parse_tool_args(rest, base, __doc__)
+    """The main job's resolved config from the command line (e2e.job.job_config)."""
+    return job_config(list(sys.argv[1:] if argv is None else argv), __doc__)
 
 
 def parse_and_run(argv: list[str] | None) -> int:

@@ -53,6 +53,16 @@ class AbstractAgent(nn.Module, ABC):
     def get_training_callbacks(self) -> list:
         return []
 
+    def vocabulary_request(self) -> dict | None:
+        """None, or what the training job prepares before `fit` for a planner over a trajectory vocabulary:
+        {"num_anchors": K, "pdm_metric": None | "v1.1" | "v2"}: K anchors fitted on the training split
+        (e2e.anchors, installed with `set_anchors`) and, with a metric, every anchor's PDM sub-scores in every
+        training scene attached to its targets as ``anchor_scores`` (e2e.anchor_targets)."""
+        return None
+
+    def set_anchors(self, anchors: torch.Tensor) -> None:
+        raise NotImplementedError(f"{type(self).__name__} plans over no trajectory vocabulary")
+
     def predict(self, agent_input: AgentInput) -> dict[str, torch.Tensor]:
         """Every model output for one input (eval mode, no_grad): builders -> batch of one -> forward, batch
         dimension removed, on the CPU, floats as float32. A multi-modal planner's modes and scores come along."""

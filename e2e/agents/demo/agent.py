@@ -111,7 +111,10 @@ class DeMoE2EAgent(AbstractAgent):
         cfg = self._config["loss"]
         agent_class, agent_box = agent_detection_loss(targets, predictions, self._config["encoder"])
         bev = bev_semantic_loss(targets, predictions)
-        plan = planner_loss(predictions, targets["trajectory"], {k: cfg[k] for k in LOSS_DEFAULTS})
+        planner_cfg = self._config["planner"]
+        plan = planner_loss(predictions, targets["trajectory"], {k: cfg[k] for k in LOSS_DEFAULTS},
+                            anchors=self._planner.anchors if planner_cfg["mode_anchors"] else None,
+                            anchor_scores=targets.get("anchor_scores"))
         total = cfg["bev_weight"] * bev + cfg["agent_weight"] * (agent_class + agent_box) + plan.pop("loss")
         return {"loss": total, "bev_semantic": bev.detach(), "agent_class": agent_class.detach(),
                 "agent_box": agent_box.detach(), **plan,
@@ -120,6 +123,17 @@ class DeMoE2EAgent(AbstractAgent):
 
     def compute_loss(self, features, targets, predictions) -> torch.Tensor:
         return self.compute_loss_terms(features, targets, predictions)["loss"]
+
+    def vocabulary_request(self) -> dict | None:
+        """What the training job must prepare (see AbstractAgent.vocabulary_request)."""
+        planner = self._config["planner"]
+        if not planner["mode_anchors"]:
+            return None
+        metric = planner["pdm_scoring"]
+        return {"num_anchors": planner["num_modes"], "pdm_metric": None if metric == "off" else metric}
+
+    def set_anchors(self, anchors: torch.Tensor) -> None:
+        self._planner.set_anchors(anchors)
 
     def get_optimizers(self) -> torch.optim.Optimizer:
         """AdamW; no weight decay on 1-D parameters (biases, norms, Mamba D) and on Mamba's A_log."""

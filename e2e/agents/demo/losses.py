@@ -1,8 +1,11 @@
 """DeMo planner losses (docs/model.md, 'Losses'): L_ts on the state-consistency trajectory, winner-take-all L_m on the
-mode-localization modes and L_final on every hybrid cascade layer.
+mode-localization modes and L_final on every hybrid cascade layer; with anchored modes an anchor term and with
+PDM-aware scoring L_pdm.
 
 Winner-take-all: only the mode nearest the ground truth (mean xy distance over the poses) is regressed, so the
-other modes stay free to cover other manoeuvres; the scores learn to pick that mode with cross-entropy.
+other modes stay free to cover other manoeuvres; the scores learn to pick that mode with cross-entropy. With
+anchors the winner is the mode whose anchor is nearest, the same in every layer, and the other modes are held
+near their anchors (so that what the PDM heads learned about an anchor describes the mode that is driven).
 """
 
 from __future__ import annotations
@@ -23,6 +26,8 @@ LOSS_DEFAULTS: dict = {
     # winner flips between them from step to step, a label the scores cannot learn, while the soft target
     # still ranks the modes that are far off below them.
     "score_temperature": 0.0,
+    "anchor_weight": 0.1,  # anchored modes: SmoothL1 of the non-winning modes' xy to their anchors
+    "pdm_weight": 1.0,  # PDM-aware scoring: BCE of the predicted sub-scores on the anchors' scores
 }
 
 
@@ -42,38 +47,74 @@ def nearest_mode(mode_trajectories: torch.Tensor, target: torch.Tensor) -> torch
 
 
 def winner_take_all_loss(mode_trajectories: torch.Tensor, mode_scores: torch.Tensor, target: torch.Tensor,
-                         label_smoothing: float = 0.0, temperature: float = 0.0) -> dict:
-    """SmoothL1 on (x, y, heading) of the nearest mode + cross-entropy of the score logits (B, K) on its index,
-    or, with ``temperature`` > 0, on the soft target softmax(-distance / temperature)."""
+                         label_smoothing: float = 0.0, temperature: float = 0.0,
+                         anchors: torch.Tensor | None = None) -> dict:
+    """SmoothL1 on (x, y, heading) of the winning mode + cross-entropy of the score logits (B, K) on its index,
+    or, with ``temperature`` > 0, on the soft target softmax(-distance / temperature).
+
+    The winner is the mode nearest the target, or with ``anchors`` (K, T, 3) the mode of the nearest anchor; then
+    ``anchor`` is the SmoothL1 of the other modes' xy to their anchors."""
     target = target.to(mode_trajectories.dtype)
-    distance = mode_distances(mode_trajectories.detach(), target)
+    reference = mode_trajectories.detach() if anchors is None else anchors.to(target.dtype)[None]
+    distance = mode_distances(reference.expand_as(mode_trajectories), target)
     best = distance.argmin(dim=1)
-    winner = mode_trajectories[torch.arange(best.shape[0], device=best.device), best]
+    rows = torch.arange(best.shape[0], device=best.device)
     labels = torch.softmax(-distance / temperature, dim=1) if temperature > 0 else best
-    return {
-        "reg": F.smooth_l1_loss(winner, target),
+    out = {
+        "reg": F.smooth_l1_loss(mode_trajectories[rows, best], target),
         "cls": F.cross_entropy(mode_scores, labels, label_smoothing=label_smoothing),
         "best": best,
     }
+    if anchors is not None:
+        others = torch.ones(mode_scores.shape, dtype=torch.bool, device=best.device)
+        others[rows, best] = False
+        gap = F.smooth_l1_loss(mode_trajectories[..., :2], reference[..., :2].expand_as(mode_trajectories[..., :2]),
+                               reduction="none").mean(dim=(-1, -2))
+        out["anchor"] = (gap * others).sum() / others.sum().clamp_min(1)
+    return out
 
 
-def planner_loss(outputs: dict, target_trajectory: torch.Tensor, config: dict | None = None) -> dict:
-    """Weighted L_ts + L_m + L_final from a ``DeMoPlanner`` output dict and the GT trajectory (B, T, 3).
+def pdm_score_loss(layer_pdm_logits: torch.Tensor, anchor_scores: torch.Tensor) -> torch.Tensor:
+    """BCE of every layer's sub-score logits (L, B, K, M) on the anchors' PDM sub-scores (B, K, >= M) (the
+    vocabulary's columns in order; extra trailing columns, the total score, are not predicted)."""
+    targets = anchor_scores[..., :layer_pdm_logits.shape[-1]].to(layer_pdm_logits.dtype)
+    return F.binary_cross_entropy_with_logits(layer_pdm_logits, targets[None].expand_as(layer_pdm_logits))
 
-    Returns the scalar ``loss`` and its parts (``ts``, ``mode_reg``, ``mode_cls``, ``final_reg``, ``final_cls``)
-    for logging.
+
+def planner_loss(outputs: dict, target_trajectory: torch.Tensor, config: dict | None = None,
+                 anchors: torch.Tensor | None = None, anchor_scores: torch.Tensor | None = None) -> dict:
+    """Weighted L_ts + L_m + L_final (+ anchor term, + L_pdm) from a ``DeMoPlanner`` output dict and the GT
+    trajectory (B, T, 3); ``anchors`` (K, T, 3) for anchored modes, ``anchor_scores`` (B, K, M) for PDM-aware
+    scoring. Terms of branches the planner does not have (no state / mode queries) are left out.
+
+    Returns the scalar ``loss`` and its parts for logging.
     """
     cfg = resolve_loss_config(config)
-    target = target_trajectory.to(outputs["ts_trajectory"].dtype)
-    score_args = (cfg["score_label_smoothing"], cfg["score_temperature"])
-    ts = F.smooth_l1_loss(outputs["ts_trajectory"], target)
-    mode = winner_take_all_loss(outputs["m_trajectories"], outputs["m_scores"], target, *score_args)
+    target = target_trajectory.to(outputs["mode_trajectories"].dtype)
+    score_args = (cfg["score_label_smoothing"], cfg["score_temperature"], anchors)
+    loss = target.new_zeros(())
+    parts: dict = {}
+    if "ts_trajectory" in outputs:
+        parts["ts"] = F.smooth_l1_loss(outputs["ts_trajectory"], target)
+        loss = loss + cfg["ts_weight"] * parts["ts"]
     layers = [winner_take_all_loss(traj, scores, target, *score_args)
               for traj, scores in zip(outputs["layer_trajectories"], outputs["layer_scores"])]
-    final_reg = torch.stack([layer["reg"] for layer in layers]).mean()
-    final_cls = torch.stack([layer["cls"] for layer in layers]).mean()
-    loss = (cfg["ts_weight"] * ts
-            + cfg["mode_weight"] * (mode["reg"] + cfg["score_weight"] * mode["cls"])
-            + cfg["final_weight"] * (final_reg + cfg["score_weight"] * final_cls))
-    return {"loss": loss, "ts": ts.detach(), "mode_reg": mode["reg"].detach(), "mode_cls": mode["cls"].detach(),
-            "final_reg": final_reg.detach(), "final_cls": final_cls.detach()}
+    parts["final_reg"] = torch.stack([layer["reg"] for layer in layers]).mean()
+    parts["final_cls"] = torch.stack([layer["cls"] for layer in layers]).mean()
+    loss = loss + cfg["final_weight"] * (parts["final_reg"] + cfg["score_weight"] * parts["final_cls"])
+    anchor_terms = [layer["anchor"] for layer in layers if "anchor" in layer]
+    if "m_trajectories" in outputs:
+        mode = winner_take_all_loss(outputs["m_trajectories"], outputs["m_scores"], target, *score_args)
+        parts["mode_reg"], parts["mode_cls"] = mode["reg"], mode["cls"]
+        loss = loss + cfg["mode_weight"] * (mode["reg"] + cfg["score_weight"] * mode["cls"])
+        anchor_terms += [mode["anchor"]] if "anchor" in mode else []
+    if anchor_terms:
+        parts["anchor"] = torch.stack(anchor_terms).mean()
+        loss = loss + cfg["anchor_weight"] * parts["anchor"]
+    if "layer_pdm_logits" in outputs:
+        if anchor_scores is None:
+            raise KeyError("planner_loss: PDM-aware scoring needs the targets' 'anchor_scores' (the anchors' PDM "
+                           "sub-scores, attached by e2e.anchor_targets)")
+        parts["pdm"] = pdm_score_loss(outputs["layer_pdm_logits"], anchor_scores)
+        loss = loss + cfg["pdm_weight"] * parts["pdm"]
+    return {"loss": loss, **{k: v.detach() for k, v in parts.items()}}

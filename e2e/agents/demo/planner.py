@@ -20,6 +20,8 @@ from e2e.layers.attention import AttentionBlock, feed_forward
 from e2e.layers.deform_attn import DeformableBEVAttention
 from e2e.layers.mamba import MambaStack
 from navsim_io.config import merge
+from navsim_io.pdm.score_parts import weighted_score
+from navsim_io.pdm.vocabulary import VOCABULARY_COLUMNS
 
 PLANNER_DEFAULTS: dict = {
     "d_model": 256,  # C; must equal the encoder's d_model
@@ -51,8 +53,24 @@ PLANNER_DEFAULTS: dict = {
     # predict offsets from the constant-velocity rollout of the current ego velocity (an anchor prior, as
     # DiffusionDrive's anchors), so the network learns only the manoeuvre, not the speed it is told.
     "motion_prior": "none",
+    # Anchored modes: the K modes start from a k-means vocabulary of the training split's ground-truth trajectories
+    # (e2e.anchors; fitted by the training job, a buffer saved with the checkpoint): mode queries are built from
+    # the anchors, trajectories are offsets from them, and the winner-take-all label is the nearest anchor,
+    # shared by every cascade layer.
+    "mode_anchors": False,
+    # PDM-aware mode scoring (Hydra-MDP's idea): "off", or the metric ("v1.1" | "v2") whose sub-scores of every
+    # anchor each cascade layer learns to predict (targets from the project's scorer); the driven mode maximises
+    # log(predicted score) + selection_imitation_weight * log softmax(imitation scores). Needs mode_anchors.
+    "pdm_scoring": "off",
+    "selection_imitation_weight": 1.0,
+    # Ablation switches of the paper's components (docs/model.md, 'Ablations').
+    "state_queries": True,  # False: no state-consistency branch; hybrid queries = mode queries + time embedding
+    "mode_queries": True,  # False: no mode-localization branch; hybrid queries = state queries + mode embeddings
+    "temporal_mixer": "mamba",  # mamba | attention (bidirectional self-attention over T instead of Mamba)
+    "deformable_attention": True,  # False: the cascade does not sample the dense BEV map
 }
 MOTION_PRIORS = ("none", "constant_velocity")
+TEMPORAL_MIXERS = ("mamba", "attention")
 STATUS_VELOCITY = slice(4, 6)  # status_feature = driving_command(4) + velocity(2) + acceleration(2), ego frame
 
 
@@ -63,7 +81,32 @@ def resolve_planner_config(config: dict | None) -> dict:
         raise ValueError(f"planner config 'motion_prior' = {resolved['motion_prior']!r}; known: {MOTION_PRIORS}")
     if resolved["hybrid_layers"] < 1:
         raise ValueError("planner config 'hybrid_layers' must be >= 1: the cascade produces the final modes")
+    if resolved["temporal_mixer"] not in TEMPORAL_MIXERS:
+        raise ValueError(f"planner config 'temporal_mixer' = {resolved['temporal_mixer']!r}; known: {TEMPORAL_MIXERS}")
+    if resolved["pdm_scoring"] not in ("off", *VOCABULARY_COLUMNS):
+        raise ValueError(f"planner config 'pdm_scoring' = {resolved['pdm_scoring']!r}; known: "
+                         f"{('off', *VOCABULARY_COLUMNS)}")
+    if resolved["pdm_scoring"] != "off" and not resolved["mode_anchors"]:
+        raise ValueError("planner config 'pdm_scoring' needs 'mode_anchors': true (the heads learn the scores of "
+                         "the anchors)")
+    if not (resolved["state_queries"] or resolved["mode_queries"]):
+        raise ValueError("planner config: 'state_queries' and 'mode_queries' cannot both be false")
     return resolved
+
+
+def pdm_columns(metric: str) -> tuple[str, ...]:
+    """The sub-scores a PDM-aware head predicts (every column the score combines; not the score itself)."""
+    return tuple(c for c in VOCABULARY_COLUMNS[metric] if c != "score")
+
+
+def temporal_mixer(cfg: dict, n_layers: int) -> nn.Module:
+    """Bidirectional mixing along T: DeMo's Mamba stack, or (ablation) as many self-attention blocks."""
+    c = cfg["d_model"]
+    if cfg["temporal_mixer"] == "mamba":
+        return MambaStack(c, n_layers, bidirectional=True, scan=cfg["mamba_scan"], d_state=cfg["d_state"],
+                          d_conv=cfg["d_conv"], expand=cfg["expand"])
+    return nn.Sequential(*(AttentionBlock(c, cfg["num_heads"], 0, cfg["dropout"], cfg["norm_first"])
+                           for _ in range(n_layers)))
 
 
 def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
@@ -92,22 +135,28 @@ class HybridCouplingLayer(nn.Module):
         self.interaction_cross = AttentionBlock(c, heads, 0, drop, pre, cross=True)
         self.hybrid_self = AttentionBlock(c, heads, 0, drop, pre)
         self.mode_self = AttentionBlock(c, heads, 0, drop, pre)
-        self.temporal_mamba = MambaStack(c, 1, bidirectional=True, scan=cfg["mamba_scan"], d_state=cfg["d_state"],
-                                         d_conv=cfg["d_conv"], expand=cfg["expand"])
-        self.deform = DeformableBEVAttention(c, cfg["deform_heads"], cfg["deform_points"], cfg["bev_range"])
-        self.norm_deform = nn.LayerNorm(c)
+        self.temporal_name = f"temporal_{cfg['temporal_mixer']}"  # temporal_mamba (the paper) | temporal_attention
+        setattr(self, self.temporal_name, temporal_mixer(cfg, 1))
+        if cfg["deformable_attention"]:
+            self.deform = DeformableBEVAttention(c, cfg["deform_heads"], cfg["deform_points"], cfg["bev_range"])
+            self.norm_deform = nn.LayerNorm(c)
         self.ffn = feed_forward(c, ffn, drop)
         self.norm_ffn = nn.LayerNorm(c)
         self.dropout = nn.Dropout(drop)
         self.traj_head = _mlp(c, c, 3)
         self.score_head = _mlp(c, c, 1)
+        if cfg["pdm_scoring"] != "off":
+            self.pdm_head = _mlp(c, c, len(pdm_columns(cfg["pdm_scoring"])))
 
     def _residual(self, x: torch.Tensor, fn, norm: nn.LayerNorm) -> torch.Tensor:
         if self.norm_first:
             return x + self.dropout(fn(norm(x)))
         return norm(x + self.dropout(fn(x)))
 
-    def forward(self, q: torch.Tensor, interaction: torch.Tensor, dense_bev: torch.Tensor, ref_xy: torch.Tensor):
+    def forward(self, q: torch.Tensor, interaction: torch.Tensor, dense_bev: torch.Tensor | None,
+                ref_xy: torch.Tensor):
+        """Returns the refined queries, trajectories (B, K, T, 3), imitation scores (B, K) and the PDM sub-score
+        logits (B, K, M) (None without PDM-aware scoring)."""
         b, k, t, c = q.shape
         q = q + self.waypoint_embedding(ref_xy.detach() / self.bev_range)
         x = self.interaction_cross(q.reshape(b, k * t, c), interaction)
@@ -115,22 +164,26 @@ class HybridCouplingLayer(nn.Module):
         x = x.view(b, k, t, c).transpose(1, 2).reshape(b * t, k, c)
         x = self.mode_self(x)
         x = x.view(b, t, k, c).transpose(1, 2).reshape(b * k, t, c)
-        x = self.temporal_mamba(x).view(b, k * t, c)
-        ref = ref_xy.detach().reshape(b, k * t, 2)
-        x = self._residual(x, lambda y: self.deform(y, ref, dense_bev), self.norm_deform)
+        x = getattr(self, self.temporal_name)(x).view(b, k * t, c)
+        if dense_bev is not None:
+            ref = ref_xy.detach().reshape(b, k * t, 2)
+            x = self._residual(x, lambda y: self.deform(y, ref, dense_bev), self.norm_deform)
         x = self._residual(x, self.ffn, self.norm_ffn).view(b, k, t, c)
         raw = self.traj_head(x)
         trajectory = _pose(torch.cat([ref_xy.detach() + raw[..., :2], raw[..., 2:3]], dim=-1))
-        scores = self.score_head(x.max(dim=2).values).squeeze(-1)
-        return x, trajectory, scores
+        pooled = x.max(dim=2).values
+        pdm_logits = self.pdm_head(pooled) if hasattr(self, "pdm_head") else None
+        return x, trajectory, self.score_head(pooled).squeeze(-1), pdm_logits
 
 
 class DeMoPlanner(nn.Module):
     """Decoupled multi-mode planner; see the module docstring.  ``forward`` returns
 
-    ``trajectory`` (B, T, 3) top-scoring mode, ``mode_trajectories`` (B, K, T, 3) and ``mode_scores`` (B, K) logits
-    of the last cascade layer, ``layer_trajectories`` (L, B, K, T, 3) / ``layer_scores`` (L, B, K) of every cascade
-    layer, and the auxiliary ``ts_trajectory`` (B, T, 3), ``m_trajectories`` (B, K, T, 3), ``m_scores`` (B, K).
+    ``trajectory`` (B, T, 3) the selected mode, ``mode_trajectories`` (B, K, T, 3) and ``mode_scores`` (B, K)
+    imitation logits of the last cascade layer, ``selection_scores`` (B, K) what the selection maximised,
+    ``layer_trajectories`` (L, B, K, T, 3) / ``layer_scores`` (L, B, K) of every cascade layer, the auxiliary
+    ``ts_trajectory`` (B, T, 3) (with state queries), ``m_trajectories`` (B, K, T, 3) and ``m_scores`` (B, K)
+    (with mode queries), and with PDM-aware scoring ``layer_pdm_logits`` (L, B, K, M) and ``pdm_predicted`` (B, K).
     """
 
     def __init__(self, config: dict | None = None):
@@ -145,33 +198,51 @@ class DeMoPlanner(nn.Module):
         # Context tokens (the encoder's bev_tokens already carry its learned position embedding).
         self.ego_mlp = _mlp(cfg["status_dim"], c, c)
         self.ego_norm = nn.LayerNorm(c) if cfg["ego_norm"] else nn.Identity()
-        # Per-pixel Linear(C + bev_channels -> C) on [upsampled tokens, FPN map], split in its two column blocks:
-        # the token block commutes with bilinear upsampling, so it runs on the 64 tokens instead of 64x64 pixels.
-        self.bev_token_proj = nn.Linear(c, c)
-        self.bev_fpn_proj = nn.Linear(cfg["bev_channels"], c, bias=False)
-        self.bev_norm = nn.LayerNorm(c)
+        if cfg["deformable_attention"]:
+            # Per-pixel Linear(C + bev_channels -> C) on [upsampled tokens, FPN map], split in its two column
+            # blocks: the token block commutes with bilinear upsampling, so it runs on the 64 tokens, not 64x64 pixels.
+            self.bev_token_proj = nn.Linear(c, c)
+            self.bev_fpn_proj = nn.Linear(cfg["bev_channels"], c, bias=False)
+            self.bev_norm = nn.LayerNorm(c)
 
         # State consistency: time-embedded queries -> cross-attention -> bidirectional Mamba over T.
         self.register_buffer("times", cfg["time_step"] * torch.arange(1, t + 1, dtype=torch.float32)[:, None],
                              persistent=False)
         self.time_mlp = nn.Sequential(nn.Linear(1, c // 2), nn.GELU(), nn.Linear(c // 2, c))
-        self.state_cross = nn.ModuleList(AttentionBlock(c, heads, ffn, drop, pre, cross=True)
-                                         for _ in range(cfg["state_cross_layers"]))
-        self.state_mamba = MambaStack(c, cfg["state_mamba_layers"], bidirectional=True, scan=cfg["mamba_scan"],
-                                      d_state=cfg["d_state"], d_conv=cfg["d_conv"], expand=cfg["expand"])
-        self.state_head = _mlp(c, c, 3)
+        if cfg["state_queries"]:
+            self.state_cross = nn.ModuleList(AttentionBlock(c, heads, ffn, drop, pre, cross=True)
+                                             for _ in range(cfg["state_cross_layers"]))
+            self.state_temporal_name = f"state_{cfg['temporal_mixer']}"  # state_mamba (the paper) | state_attention
+            setattr(self, self.state_temporal_name, temporal_mixer(cfg, cfg["state_mamba_layers"]))
+            self.state_head = _mlp(c, c, 3)
 
-        # Mode localization: learned mode embeddings + F_ego -> cross-attention -> mode self-attention.
+        # Mode localization: learned mode embeddings (+ the anchors' encoding) + F_ego -> cross-attention -> mode
+        # self-attention.
         self.mode_embedding = nn.Embedding(k, c)
-        self.mode_cross = nn.ModuleList(AttentionBlock(c, heads, ffn, drop, pre, cross=True)
-                                        for _ in range(cfg["mode_cross_layers"]))
-        self.mode_self = nn.ModuleList(AttentionBlock(c, heads, ffn, drop, pre)
-                                       for _ in range(cfg["mode_self_layers"]))
-        self.mode_head = _mlp(c, 2 * c, t * 3)
-        self.mode_score_head = _mlp(c, c, 1)
+        if cfg["mode_anchors"]:
+            # Filled by the training job (e2e.anchors.fit_anchors); persistent, so a checkpoint carries them.
+            self.register_buffer("anchors", torch.zeros(k, t, 3))
+            self.anchor_encoder = _mlp(2 * t, c, c)
+        if cfg["mode_queries"]:
+            self.mode_cross = nn.ModuleList(AttentionBlock(c, heads, ffn, drop, pre, cross=True)
+                                            for _ in range(cfg["mode_cross_layers"]))
+            self.mode_self = nn.ModuleList(AttentionBlock(c, heads, ffn, drop, pre)
+                                           for _ in range(cfg["mode_self_layers"]))
+            self.mode_head = _mlp(c, 2 * c, t * 3)
+            self.mode_score_head = _mlp(c, c, 1)
 
         # Hybrid coupling, refined in cascade.
         self.hybrid = nn.ModuleList(HybridCouplingLayer(cfg) for _ in range(cfg["hybrid_layers"]))
+
+    def set_anchors(self, anchors: torch.Tensor) -> None:
+        """Install the (K, T, 3) vocabulary the modes start from (mode_anchors only)."""
+        if not self.config["mode_anchors"]:
+            raise ValueError("DeMoPlanner: set_anchors needs planner config 'mode_anchors': true")
+        anchors = torch.as_tensor(anchors, dtype=self.anchors.dtype)
+        if anchors.shape != self.anchors.shape:
+            raise ValueError(f"DeMoPlanner: anchors of shape {tuple(anchors.shape)}, expected "
+                             f"{tuple(self.anchors.shape)} (num_modes, num_poses, 3)")
+        self.anchors.copy_(anchors)
 
     def _check_inputs(self, encoder_out: dict, status_feature: torch.Tensor) -> None:
         c = self.config["d_model"]
@@ -222,43 +293,70 @@ class DeMoPlanner(nn.Module):
         f_ego = self.ego_norm(f_ego)[:, None]
         context = torch.cat([f_bev, f_agent, f_ego], dim=1)
         interaction = torch.cat([f_agent, f_ego], dim=1)
-        dense_bev = self.dense_bev(f_bev, encoder_out["bev_feature_map"])
+        dense_bev = self.dense_bev(f_bev, encoder_out["bev_feature_map"]) \
+            if self.config["deformable_attention"] else None
         b, k, t = f_bev.shape[0], self.num_modes, self.num_poses
+        out: dict = {}
 
         q_s = self.time_mlp(self.times.to(f_bev.dtype))[None].expand(b, -1, -1)
-        if self.config["ego_state_queries"]:
-            q_s = q_s + f_ego
-        for block in self.state_cross:
-            q_s = block(q_s, context)
-        q_s = self.state_mamba(q_s)
         prior = self.motion_prior(status_feature.to(f_bev.dtype))
-        ts_trajectory = _pose(self.state_head(q_s) + prior)
+        if self.config["state_queries"]:
+            if self.config["ego_state_queries"]:
+                q_s = q_s + f_ego
+            for block in self.state_cross:
+                q_s = block(q_s, context)
+            q_s = getattr(self, self.state_temporal_name)(q_s)
+            out["ts_trajectory"] = _pose(self.state_head(q_s) + prior)
 
         q_m = self.mode_embedding.weight[None] + f_ego
-        for block in self.mode_cross:
-            q_m = block(q_m, context)
-        for block in self.mode_self:
-            q_m = block(q_m)
-        m_trajectories = _pose(self.mode_head(q_m).view(b, k, t, 3) + prior[:, None])
-        m_scores = self.mode_score_head(q_m).squeeze(-1)
+        if self.config["mode_anchors"]:
+            anchors = self.anchors.to(f_bev.dtype)
+            q_m = q_m + self.anchor_encoder(anchors[..., :2].flatten(1) / self.config["bev_range"])[None]
+            start = anchors[None].expand(b, -1, -1, -1)
+        else:
+            start = out["ts_trajectory"] if "ts_trajectory" in out else prior
+            start = start[:, None].expand(-1, k, -1, -1)
+        if self.config["mode_queries"]:
+            for block in self.mode_cross:
+                q_m = block(q_m, context)
+            for block in self.mode_self:
+                q_m = block(q_m)
+            base = anchors[None] if self.config["mode_anchors"] else prior[:, None]
+            out["m_trajectories"] = _pose(self.mode_head(q_m).view(b, k, t, 3) + base)
+            out["m_scores"] = self.mode_score_head(q_m).squeeze(-1)
+            start = out["m_trajectories"]
 
         q_h = q_m[:, :, None] + q_s[:, None]
-        ref_xy = m_trajectories[..., :2]
-        layer_trajectories, layer_scores = [], []
+        ref_xy = start[..., :2]
+        layer_trajectories, layer_scores, layer_pdm = [], [], []
         for layer in self.hybrid:
-            q_h, trajectories, scores = layer(q_h, interaction, dense_bev, ref_xy)
+            q_h, trajectories, scores, pdm_logits = layer(q_h, interaction, dense_bev, ref_xy)
             ref_xy = trajectories[..., :2]
             layer_trajectories.append(trajectories)
             layer_scores.append(scores)
+            layer_pdm.append(pdm_logits)
         mode_trajectories, mode_scores = layer_trajectories[-1], layer_scores[-1]
-        best = mode_scores.argmax(dim=1)
-        return {
+        selection = mode_scores
+        if self.config["pdm_scoring"] != "off":
+            out["layer_pdm_logits"] = torch.stack(layer_pdm)
+            out["pdm_predicted"] = self.predicted_score(layer_pdm[-1])
+            selection = (out["pdm_predicted"].clamp_min(1e-6).log()
+                         + self.config["selection_imitation_weight"] * mode_scores.log_softmax(dim=1))
+        best = selection.argmax(dim=1)
+        out.update({
             "trajectory": mode_trajectories[torch.arange(b, device=best.device), best],
             "mode_trajectories": mode_trajectories,
             "mode_scores": mode_scores,
+            "selection_scores": selection,
             "layer_trajectories": torch.stack(layer_trajectories),
             "layer_scores": torch.stack(layer_scores),
-            "ts_trajectory": ts_trajectory,
-            "m_trajectories": m_trajectories,
-            "m_scores": m_scores,
-        }
+        })
+        return out
+
+    def predicted_score(self, pdm_logits: torch.Tensor) -> torch.Tensor:
+        """(B, K) PDM score of each mode from its predicted sub-scores (B, K, M), combined by the metric's own
+        formula (navsim_io.pdm.score_parts.weighted_score)."""
+        metric = self.config["pdm_scoring"]
+        probabilities = torch.sigmoid(pdm_logits.float())
+        sub = {name: probabilities[..., i] for i, name in enumerate(pdm_columns(metric))}
+        return weighted_score(sub, metric)

@@ -67,8 +67,14 @@ TRANSFUSER_DEFAULTS: dict[str, Any] = {
     "bev_features_channels": 64,
     "bev_down_sample_factor": 4,
     "bev_upsample_factor": 2,
+    # "navsim": the semantic head reads the whole +-range feature map and is stretched onto the front-half target
+    # (NAVSIM's layout, needed to load its checkpoints); "aligned": it reads only the feature rows ahead of the ego
+    # (x >= 0), so every feature pixel is supervised with the labels of the place it covers, as the deformable
+    # attention that samples it at metric positions assumes.
+    "bev_semantic_layout": "navsim",
     "lr": 1e-4,
 }
+BEV_SEMANTIC_LAYOUTS = ("navsim", "aligned")
 
 
 def transfuser_config(overrides: dict | None = None) -> dict:
@@ -79,7 +85,27 @@ def transfuser_config(overrides: dict | None = None) -> dict:
                        ("LiDAR raster x", nx), ("LiDAR raster y", ny)):
         if size % 32:
             raise ValueError(f"TransFuser config: {name} = {size} must be a multiple of 32 (the ResNet stride)")
+    layout = config["bev_semantic_layout"]
+    if layout not in BEV_SEMANTIC_LAYOUTS:
+        raise ValueError(f"TransFuser config: bev_semantic_layout = {layout!r}; known: {BEV_SEMANTIC_LAYOUTS}")
+    if layout == "aligned":
+        ahead = (config["bev_pixel_height"] * config["bev_pixel_size"], config["lidar_max_x"])
+        across = (config["bev_pixel_width"] * config["bev_pixel_size"], config["lidar_max_y"] - config["lidar_min_y"])
+        if ahead[0] != ahead[1] or across[0] != across[1] or config["lidar_min_x"] >= 0:
+            raise ValueError(f"TransFuser config: bev_semantic_layout = 'aligned' needs the BEV target to cover the "
+                             f"LiDAR area ahead of the ego: target {ahead[0]} x {across[0]} m vs LiDAR x 0..{ahead[1]}, "
+                             f"y {across[1]} m wide")
     return config
+
+
+def semantic_head_input(bev_feature_map: torch.Tensor, config: dict) -> torch.Tensor:
+    """What the BEV semantic head reads: the whole (B, C, H, W) map (NAVSIM) or its rows ahead of the ego, x >= 0
+    (rows run along ego x from lidar_min_x to lidar_max_x)."""
+    if config["bev_semantic_layout"] == "navsim":
+        return bev_feature_map
+    rows = bev_feature_map.shape[2]
+    first = round(rows * -config["lidar_min_x"] / (config["lidar_max_x"] - config["lidar_min_x"]))
+    return bev_feature_map[:, :, first:]
 
 
 def _resnet(config: dict, architecture: str, in_chans: int, pretrained: bool) -> nn.Module:
@@ -336,7 +362,7 @@ class TransfuserEncoder(nn.Module):
         trajectory_query, agent_queries = query_out.split(self._query_splits, dim=1)
         out = {
             "trajectory": self._trajectory_head(trajectory_query),
-            "bev_semantic_map": self._bev_semantic_head(bev_feature_upscale),
+            "bev_semantic_map": self._bev_semantic_head(semantic_head_input(bev_feature_upscale, self.config)),
             "bev_tokens": keyval[:, :-1],
             "status_token": keyval[:, -1],
             "bev_feature_map": bev_feature_upscale,
