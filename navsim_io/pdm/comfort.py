@@ -24,6 +24,11 @@ MAX_ABS_YAW_ACCEL = 1.93
 MAX_ABS_LON_JERK = 4.13
 MAX_ABS_YAW_RATE = 0.95
 DECIMALS = 8
+# Open bounds of the six checks, in comfort_checks' order.
+_LOW = np.array([MIN_LON_ACCEL, -MAX_ABS_LAT_ACCEL, -MAX_ABS_MAG_JERK, -MAX_ABS_LON_JERK, -MAX_ABS_YAW_ACCEL,
+                 -MAX_ABS_YAW_RATE])
+_HIGH = np.array([MAX_LON_ACCEL, MAX_ABS_LAT_ACCEL, MAX_ABS_MAG_JERK, MAX_ABS_LON_JERK, MAX_ABS_YAW_ACCEL,
+                  MAX_ABS_YAW_RATE])
 
 
 @lru_cache(maxsize=64)
@@ -59,10 +64,6 @@ def phase_unwrap(headings: np.ndarray) -> np.ndarray:
     return headings - two_pi * adjustments
 
 
-def _inside(values: np.ndarray, low: float, high: float) -> np.ndarray:
-    return np.all((values > low) & (values < high), axis=-1)
-
-
 def comfort_checks(states: np.ndarray, version: str = "v1.1", step_s: float = 0.1) -> np.ndarray:
     """(B, T, 11) states at step_s -> (B, 6) bool: lon acc, lat acc, jerk magnitude, lon jerk, yaw acc, yaw rate."""
     n_time = states.shape[1]
@@ -79,19 +80,13 @@ def comfort_checks(states: np.ndarray, version: str = "v1.1", step_s: float = 0.
         lat = acc_y
     magnitude = np.hypot(acc_x, acc_y)
     heading = phase_unwrap(states[..., STATE_HEADING])
-
-    out = np.empty((states.shape[0], 6), dtype=bool)
-    out[:, 0] = _inside(_smooth(lon, lon_lat_window), MIN_LON_ACCEL, MAX_LON_ACCEL)
-    out[:, 1] = _inside(_smooth(lat, lon_lat_window), -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL)
-    jerk = np.round(_derivative(_smooth(magnitude, 8), delta, jerk_window), DECIMALS)
-    out[:, 2] = _inside(jerk, -MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK)
-    lon_jerk = np.round(_derivative(_smooth(lon, 8), delta, jerk_window), DECIMALS)
-    out[:, 3] = _inside(lon_jerk, -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK)
+    # Signals that share a filter are filtered in one call (the same per-row arithmetic, fewer NumPy calls).
+    accelerations = _smooth(np.stack([lon, lat]), lon_lat_window)
+    jerks = np.round(_derivative(_smooth(np.stack([magnitude, lon]), 8), delta, jerk_window), DECIMALS)
     yaw_acc = np.round(_derivative(heading, delta, 5, polyorder=3, deriv=2), DECIMALS)
-    out[:, 4] = _inside(yaw_acc, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL)
     yaw_rate = np.round(_derivative(heading, delta, 5), DECIMALS)
-    out[:, 5] = _inside(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE)
-    return out
+    values = np.concatenate([accelerations, jerks, yaw_acc[None], yaw_rate[None]])  # (6, B, T)
+    return np.all((values > _LOW[:, None, None]) & (values < _HIGH[:, None, None]), axis=-1).T
 
 
 def is_comfortable(states: np.ndarray, version: str = "v1.1") -> np.ndarray:

@@ -24,9 +24,13 @@ import enum
 import functools
 import hashlib
 import importlib
+import io
 import json
+import math
 import os
+import re
 import typing
+import zipfile
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -37,7 +41,7 @@ from shapely.geometry.base import BaseGeometry
 from navsim_io.fileio import atomic_write, atomic_write_bytes
 from navsim_io.pdm.world import PDMWorld
 
-CACHE_FORMAT = 2  # bump when the file layout or what the cache builder puts into a world changes
+CACHE_FORMAT = 3  # bump when the file layout or what the cache builder puts into a world changes
 META_KEY = "__meta__"
 BLOB_KEY = "__blob__"
 INFO_FILE = "cache_info.json"
@@ -177,12 +181,14 @@ class _Encoder:
     """Collects every array into one byte blob (8-byte aligned); the tree keeps [offset, dtype, shape].
 
     One npz member for all arrays instead of one per array: reading a member costs a zip lookup and a header
-    parse, which dominated load time for worlds with dozens of small arrays.
+    parse, which dominated load time for worlds with dozens of small arrays. Geometries are WKB arrays listed in
+    `geometries` (the tree keeps their index), so a load parses them all in one vectorized call.
     """
 
     def __init__(self) -> None:
         self.chunks: list[bytes] = []
         self.size = 0
+        self.geometries: list[list] = []
 
     def _store(self, array: np.ndarray) -> list:
         array = np.ascontiguousarray(array)
@@ -211,7 +217,8 @@ class _Encoder:
                 raise TypeError("object arrays cannot be stored in the metric cache")
             return {"__array__": self._store(value)}
         if isinstance(value, BaseGeometry):
-            return {"__wkb__": self._store(np.frombuffer(shapely.to_wkb(value), dtype=np.uint8))}
+            self.geometries.append(self._store(np.frombuffer(shapely.to_wkb(value), dtype=np.uint8)))
+            return {"__geometry__": len(self.geometries) - 1}
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             cls = type(value)
             fields = {f.name: self.encode(getattr(value, f.name)) for f in _content_fields(cls)}
@@ -244,36 +251,43 @@ def _allowed_class(path: str) -> type:
     return obj
 
 
-def _decode(node: Any, blob: np.ndarray) -> Any:
+def _decode(node: Any, blob: np.ndarray, geometries: np.ndarray) -> Any:
     if isinstance(node, list):
-        return [_decode(v, blob) for v in node]
+        return [_decode(v, blob, geometries) for v in node]
     if not isinstance(node, dict):
         return node
     if "__array__" in node:
         return _array(blob, node["__array__"])
-    if "__wkb__" in node:
-        return shapely.from_wkb(_array(blob, node["__wkb__"]).tobytes())
+    if "__geometry__" in node:
+        return geometries[node["__geometry__"]]
     if "__dataclass__" in node:
         cls = _allowed_class(node["__dataclass__"])
-        return cls(**{k: _decode(v, blob) for k, v in node["fields"].items()})
+        return cls(**{k: _decode(v, blob, geometries) for k, v in node["fields"].items()})
     if "__enum__" in node:
         return _allowed_class(node["__enum__"])(node["value"])
     if "__tuple__" in node:
-        return tuple(_decode(v, blob) for v in node["__tuple__"])
+        return tuple(_decode(v, blob, geometries) for v in node["__tuple__"])
     if "__set__" in node:
-        return set(_decode(v, blob) for v in node["__set__"])
+        return set(_decode(v, blob, geometries) for v in node["__set__"])
     if "__items__" in node:
-        return {_hashable(_decode(k, blob)): _decode(v, blob) for k, v in node["__items__"]}
-    return {k: _decode(v, blob) for k, v in node.items()}
+        return {_hashable(_decode(k, blob, geometries)): _decode(v, blob, geometries) for k, v in node["__items__"]}
+    return {k: _decode(v, blob, geometries) for k, v in node.items()}
+
+
+def _decode_world(meta: dict, blob: np.ndarray) -> Any:
+    """The tree of `meta['world']` rebuilt, its geometries parsed from WKB in one call."""
+    wkb = np.array([_array(blob, entry).tobytes() for entry in meta["geometries"]], dtype=object)
+    return _decode(meta["world"], blob, shapely.from_wkb(wkb))
 
 
 def _array(blob: np.ndarray, entry: list) -> np.ndarray:
+    """A view into the blob (which the reader owns, writable: every array of a world shares its buffer)."""
     offset, dtype, shape = entry
     dtype = np.dtype(dtype)
-    count = int(np.prod(shape, dtype=np.int64))
+    count = math.prod(shape)
     if dtype.hasobject or offset < 0 or offset + count * dtype.itemsize > blob.size:
         raise ValueError(f"array entry {entry} does not fit the data blob of {blob.size} bytes")
-    return np.frombuffer(blob, dtype=dtype, count=count, offset=offset).reshape(shape).copy()
+    return np.frombuffer(blob, dtype=dtype, count=count, offset=offset).reshape(shape)
 
 
 def _hashable(key: Any) -> Any:
@@ -297,17 +311,34 @@ def save_world(path: str | Path, world: PDMWorld, log_name: str = "", metric: st
     encoder = _Encoder()
     tree = encoder.encode(world)
     meta = {"version": cache_version(), "metric": metric, "dataset": dataset, "token": world.token,
-            "log_name": log_name, "source": source, "world": tree}
+            "log_name": log_name, "source": source, "world": tree, "geometries": encoder.geometries}
     arrays = {META_KEY: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), BLOB_KEY: encoder.blob()}
     atomic_write(path, lambda fh: np.savez(fh, **arrays))
     return path
 
 
+# The .npy header numpy writes for a 1-D uint8 array (format 1.0: magic, version, header length, padded dict).
+_BYTES_HEADER = re.compile(rb"\{'descr': '\|u1', 'fortran_order': False, 'shape': \((\d+),\), \} *\n")
+
+
+def _bytes_member(archive: zipfile.ZipFile, name: str) -> np.ndarray:
+    """A member of the npz as a (possibly read-only) array. The header numpy writes for our byte arrays is read
+    without numpy's generic header parser (an `ast.literal_eval` per member, a third of a small entry's load time);
+    any other valid .npy member is read by numpy."""
+    raw = archive.read(f"{name}.npy")
+    if raw[:8] == b"\x93NUMPY\x01\x00":
+        end = 10 + int.from_bytes(raw[8:10], "little")
+        match = _BYTES_HEADER.fullmatch(raw, 10, end)
+        if match is not None and int(match.group(1)) == len(raw) - end:
+            return np.frombuffer(raw, dtype=np.uint8, offset=end)
+    return np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
+
+
 def _read(path: Path, with_blob: bool) -> tuple[dict, np.ndarray | None]:
     try:
-        with np.load(path, allow_pickle=False) as data:
-            meta = json.loads(data[META_KEY].tobytes().decode())
-            return meta, (data[BLOB_KEY] if with_blob else None)
+        with zipfile.ZipFile(path) as archive:
+            meta = json.loads(_bytes_member(archive, META_KEY).tobytes().decode())
+            return meta, (_bytes_member(archive, BLOB_KEY).copy() if with_blob else None)
     except FileNotFoundError:
         raise
     except Exception as exc:  # zip, json and key errors all mean the same thing to the user
@@ -359,7 +390,7 @@ def load_world(path: str | Path, rebuild_hint: str = "", metric: str | None = No
             f"metric={metric} (PDM-Closed's reference differs between versions). Use that metric's cache: {hint}")
     check_source(path, meta, source, rebuild_hint)
     try:
-        world = _decode(meta["world"], blob)
+        world = _decode_world(meta, blob)
     except Exception as exc:
         raise MetricCacheError(f"metric cache file {path} (token {meta.get('token')}) is corrupt: "
                                f"{type(exc).__name__}: {exc}; delete it and rebuild the cache") from exc

@@ -8,15 +8,17 @@ not-at-fault event puts the token on the ignore list for good, an at-fault one f
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import shapely
+from numba import njit
 
 from navsim_io.pdm import ego
 from navsim_io.pdm.drivable_map import DrivableMap
 from navsim_io.pdm.observation import Observation
-from navsim_io.pdm.overlap import convex_intersects
+from navsim_io.pdm.overlap import box_hit_mask, convex_intersects
 from navsim_io.pdm.world import STATE_HEADING, STATE_VX, STATE_VY, STATE_X, STATE_Y
 
 STOPPED_SPEED_COLLISION = 5e-2  # nuPlan get_collision_type
@@ -47,19 +49,20 @@ class EgoAreas:
 
 def ego_areas(states: np.ndarray, coords: np.ndarray, drivable_map: DrivableMap, route_lane_ids) -> EgoAreas:
     """NAVSIM's `_calculate_ego_area` flags plus the intersection tests of TTC, DDC (v2) and LK."""
-    # Each point is tested only against the polygons its flags need (the corners against every lane, the centre
-    # against route lanes and intersections), and only until one polygon of a layer group contains it.
-    corners, centre = coords[:, :, :4], coords[:, :, 4]
-    lanes = drivable_map.contains(corners, drivable_map.lanes)[..., drivable_map.lanes]  # (P, T, 4, n_lanes)
-    lanes_hit = lanes.any(axis=2)
-    multiple = (lanes_hit.sum(-1) > 1) & ~(lanes.all(axis=2).any(-1))
-    non_drivable = ~drivable_map.covered(corners, drivable_map.drivable).all(-1)
+    # Two point-in-polygon passes, each point against only the layers its flags need: the corners against every
+    # lane and drivable polygon, the centre and rear axle against route lanes and intersections.
     route_ids = set(route_lane_ids)
     route = np.array([lid in route_ids for lid in drivable_map.ids], dtype=bool) & drivable_map.lanes
-    oncoming = ~drivable_map.covered(centre, route)
-    center_in_intersection = drivable_map.in_intersection(centre)
-    rear_axle = drivable_map.in_intersection(states[..., :2])
-    return EgoAreas(multiple, non_drivable, oncoming, center_in_intersection, rear_axle)
+    inside = drivable_map.contains(coords[:, :, :4], drivable_map.lanes | drivable_map.drivable)
+    lanes = inside[..., drivable_map.lanes]  # (P, T, 4, n_lanes)
+    lanes_hit = lanes.any(axis=2)
+    multiple = (lanes_hit.sum(-1) > 1) & ~(lanes.all(axis=2).any(-1))
+    non_drivable = ~inside[..., drivable_map.drivable].any(-1).all(-1)
+    points = np.stack([coords[:, :, 4], states[..., :2]], axis=2)  # (P, T, 2, 2) centre, rear axle
+    inside = drivable_map.contains(points, route | drivable_map.intersections)
+    in_intersection = inside[..., drivable_map.intersections].any(-1)
+    oncoming = ~inside[:, :, 0, route].any(-1)
+    return EgoAreas(multiple, non_drivable, oncoming, in_intersection[:, :, 0], in_intersection[:, :, 1])
 
 
 def _box_hits(ego_corners: np.ndarray, ego_centres: np.ndarray, frames: np.ndarray, obs: Observation):
@@ -67,13 +70,9 @@ def _box_hits(ego_corners: np.ndarray, ego_centres: np.ndarray, frames: np.ndarr
     if obs.boxes.shape[1] == 0:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty, empty
-    centres = obs.boxes[frames, :, :2]  # (K, N, 2)
-    radius = 0.5 * np.hypot(obs.boxes[frames, :, 3], obs.boxes[frames, :, 4])
-    dist = np.linalg.norm(ego_centres[:, :, None] - centres[None], axis=-1)
-    candidates = obs.present[frames][None] & (dist <= EGO_RADIUS + radius[None] + 1e-6)
-    p, k, n = np.nonzero(candidates)
-    hit = convex_intersects(ego_corners[p, k], obs.corners[frames[k], n])
-    return p[hit], k[hit], n[hit]
+    radius = 0.5 * np.hypot(obs.boxes[..., 3], obs.boxes[..., 4])
+    return np.nonzero(box_hit_mask(ego_corners, ego_centres, EGO_RADIUS, frames, obs.present, obs.boxes[..., :2],
+                                   radius, obs.corners))
 
 
 def _relative_angle(states_pk: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -86,9 +85,7 @@ def _relative_angle(states_pk: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _first_events(p: np.ndarray, n: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """Indices of the first event (smallest `order`) of every (p, n) pair."""
-    if len(p) == 0:
-        return np.zeros(0, dtype=np.int64)
+    """Indices of the first event (smallest `order`) of every (p, n) pair (at least one event)."""
     idx = np.lexsort((order, n, p))
     key_p, key_n = p[idx], n[idx]
     first = np.ones(len(idx), dtype=bool)
@@ -104,6 +101,10 @@ def no_at_fault_collisions(states, coords, obs: Observation, areas: EgoAreas, ig
     if ignored is not None:
         keep = ~ignored[n]
         p, k, n = p[keep], k[keep], n[keep]
+    scores = np.ones(num_p)
+    times = np.full(num_p, np.inf)
+    if len(p) == 0:  # no contact at all: nothing to classify
+        return scores, times
     st = states[p, k]
     ego_speed = np.hypot(st[:, STATE_VX], st[:, STATE_VY])
     centroids = obs.boxes[k, n, :2]
@@ -111,12 +112,10 @@ def no_at_fault_collisions(states, coords, obs: Observation, areas: EgoAreas, ig
     stopped_track = ~obs.is_agent[n] | (obs.first_speed[n] <= STOPPED_SPEED_COLLISION)
     behind = _relative_angle(st, centroids) > BEHIND_ANGLE
     bumper = coords[p, k][:, [ego.FRONT_LEFT, ego.FRONT_RIGHT]]
-    front = convex_intersects(bumper, obs.corners[k, n]) if len(p) else np.zeros(0, bool)
+    front = convex_intersects(bumper, obs.corners[k, n])
     lateral_at_fault = areas.multiple_lanes[p, k] | areas.non_drivable[p, k]
     at_fault = ~stopped_ego & (stopped_track | (~behind & (front | lateral_at_fault)))
 
-    scores = np.ones(num_p)
-    times = np.full(num_p, np.inf)
     first = _first_events(p, n, k)
     first = first[at_fault[first]]
     values = np.where(obs.is_agent[n[first]], 0.0, 0.5)
@@ -142,13 +141,15 @@ def time_to_collision(states, coords, obs: Observation, areas: EgoAreas, num_sta
     if ignored is not None:
         keep &= ~ignored[n]
     p, k, j, n = p[keep], k[keep], j[keep], n[keep]
+    scores = np.ones(num_p)
+    times = np.full(num_p, np.inf)
+    if len(p) == 0:  # no projected contact at all: nothing to classify
+        return scores, times
     st = states[p, k]
     angle = _relative_angle(st, obs.boxes[k + TTC_OFFSETS[j], n, :2])
     risky = areas.multiple_lanes[p, k] | areas.non_drivable[p, k] | areas.rear_axle_in_intersection[p, k]
     infraction = (angle < AHEAD_ANGLE) | (risky & ~(angle > BEHIND_ANGLE))
 
-    scores = np.ones(num_p)
-    times = np.full(num_p, np.inf)
     first = _first_events(p, n, k * len(TTC_OFFSETS) + j)
     first = first[infraction[first]]
     scores[p[first]] = 0.0
@@ -160,24 +161,36 @@ def drivable_area_compliance(areas: EgoAreas) -> np.ndarray:
     return np.where(areas.non_drivable.any(axis=-1), 0.0, 1.0)
 
 
+@njit(cache=True)
+def _worst_window_distance(centre, counted, horizon):
+    """Per proposal, the largest distance the centre (P, T, 2) moved on `counted` steps within a window of the
+    last horizon + 1 steps; the running sum is NumPy's cumsum order, so the bits are those of the array version."""
+    num_p, num_t = counted.shape
+    out = np.empty(num_p)
+    cumulative = np.zeros(num_t + 1)
+    for p in range(num_p):
+        worst = -np.inf
+        for t in range(num_t):
+            moved = 0.0
+            if t > 0 and counted[p, t]:
+                dx, dy = centre[p, t, 0] - centre[p, t - 1, 0], centre[p, t, 1] - centre[p, t - 1, 1]
+                moved = math.sqrt(dx * dx + dy * dy)
+            cumulative[t + 1] = cumulative[t] + moved
+            worst = max(worst, cumulative[t + 1] - cumulative[max(0, t - horizon)])
+        out[p] = worst
+    return out
+
+
 def driving_direction_compliance(coords: np.ndarray, areas: EgoAreas, exclude_intersections: bool) -> np.ndarray:
     """DDC in {0, 0.5, 1}: the largest distance driven against traffic within any 1 s window."""
-    centre = coords[:, :, 4]
-    moved = np.zeros(centre.shape[:2])
-    moved[:, 1:] = np.linalg.norm(centre[:, 1:] - centre[:, :-1], axis=-1)
     mask = areas.oncoming & ~areas.center_in_intersection if exclude_intersections else areas.oncoming
-    moved[~mask] = 0.0
-    cumulative = np.pad(np.cumsum(moved, axis=1), [(0, 0), (1, 0)])
-    t = np.arange(moved.shape[1])
-    window = cumulative[:, t + 1] - cumulative[:, np.maximum(0, t - DDC_HORIZON)]
-    worst = window.max(axis=1)
+    worst = _worst_window_distance(np.ascontiguousarray(coords[:, :, 4]), np.ascontiguousarray(mask), DDC_HORIZON)
     return np.where(worst < DDC_COMPLIANCE_M, 1.0, np.where(worst < DDC_VIOLATION_M, 0.5, 0.0))
 
 
 def raw_progress(coords: np.ndarray, centerline: shapely.LineString) -> np.ndarray:
     """Metres the box centre advanced along the centerline between t = 0 and the horizon end (>= 0)."""
-    start = shapely.line_locate_point(centerline, shapely.points(coords[:, 0, 4]))
-    end = shapely.line_locate_point(centerline, shapely.points(coords[:, -1, 4]))
+    start, end = shapely.line_locate_point(centerline, shapely.points(coords[:, [0, -1], 4])).T
     return np.clip(end - start, 0.0, None)
 
 
