@@ -5,8 +5,10 @@ Layout of `<exp_root>/<name>/`:
 
     config.yaml        the resolved config (exactly what ran)
     metadata.json      git commit, package versions, metric version, command line, time
-    checkpoints/       last.pt (every epoch), best.pt (lowest val loss), epoch_NNN.pt (if asked)
-    logs/              steps.jsonl (per logged step), epochs.csv (per epoch train/val loss)
+    checkpoints/       last.pt (every epoch), best.pt (best `train.monitor`), epoch_NNN.pt (if asked)
+    logs/              steps.jsonl (per logged step), epochs.csv (per epoch losses and epoch metrics such as
+                       val_pdms), tensorboard/ (the same values as TensorBoard event files)
+    curves.png         one panel per epoch value, redrawn every epoch
 
 `<exp_root>` is `$NAVSIM_EXP_ROOT` when set (as in NAVSIM), else `<repo>/exp`.
 """
@@ -25,7 +27,8 @@ from navsim_io.fileio import atomic_write_bytes
 
 # The model side of the stack, on top of the evaluator's stamp packages (navsim_io never imports torch, so it does
 # not list it); versions are read from package metadata, nothing is imported.
-MODEL_PACKAGES = ("torch", "torchvision", "timm", "einops", "opencv-python-headless", "pyyaml")
+MODEL_PACKAGES = ("torch", "torchvision", "timm", "einops", "opencv-python-headless", "pyyaml", "tensorboard",
+                  "matplotlib")
 
 
 def experiment_root() -> Path:
