@@ -311,3 +311,70 @@ def test_drivable_map_covered_equals_any_contains():
     for mask in (dmap.drivable, dmap.lanes, np.ones(3, bool)):
         np.testing.assert_array_equal(dmap.covered(points, mask), dmap.contains(points, mask)[..., mask].any(-1))
     assert not dmap.covered(points, dmap.drivable)[0, 0]
+
+
+def test_observation_kernel_equals_numpy_interp_over_each_tracks_sightings_bit_for_bit():
+    # The compiled 10 Hz interpolation must give np.interp's bits over a track's own sightings (headings
+    # np.unwrap'ped over them), present exactly from its first to its last sighting.
+    from navsim_io.geometry import box_corners, wrap_angle
+
+    rng = np.random.default_rng(5)
+    frames, n = 11, 40
+    present = rng.random((frames, n)) < 0.5
+    present[:, 0] = [True] * 2 + [False] * 9  # plus tracks seen twice and seen once
+    present[:, 1] = [False] * 10 + [True]
+    boxes = np.concatenate([rng.normal(0.0, 20.0, (frames, n, 2)), rng.uniform(-4.0, 4.0, (frames, n, 1)),
+                            rng.uniform(1.0, 5.0, (frames, n, 3))], axis=-1)
+    types = list(rng.choice(["vehicle", "pedestrian", "traffic_cone"], n))
+    tracks = AgentTracks([f"t{i}" for i in range(n)], types, boxes, rng.normal(0.0, 5.0, (frames, n, 2)), present)
+    obs = interpolate_observation(tracks, 5.0)
+    step_t, sighting_t = np.arange(51.0) * 0.1, np.arange(11.0) * 0.5
+    kept = [i for i in range(n) if present[:, i].any()]
+    assert obs.tokens == [f"t{i}" for i in kept]
+    for j, i in enumerate(kept):
+        sightings = np.flatnonzero(present[:, i])
+        if len(sightings) == 1:
+            assert obs.present[:, j].all() and (obs.boxes[:, j] == boxes[sightings[0], i, :5]).all()
+            continue
+        ts = sighting_t[sightings]
+        inside = (step_t >= ts[0]) & (step_t <= ts[-1])
+        np.testing.assert_array_equal(obs.present[:, j], inside)
+        heading = np.unwrap(boxes[sightings, i, 2])
+        for column, values in ((0, boxes[sightings, i, 0]), (1, boxes[sightings, i, 1]), (2, heading)):
+            expected = np.interp(step_t[inside], ts, values)
+            np.testing.assert_array_equal(obs.boxes[inside, j, column], wrap_angle(expected) if column == 2 else
+                                          expected)
+        assert (obs.boxes[~inside, j] == 0.0).all() and (obs.boxes[inside, j, 3:] == boxes[sightings[0], i, 3:5]).all()
+    b = obs.boxes
+    np.testing.assert_array_equal(obs.corners, box_corners(b[..., 0], b[..., 1], b[..., 2], b[..., 3], b[..., 4]))
+
+
+def test_pose_interpolation_kernel_equals_numpy_unwrap_and_lerp_bit_for_bit():
+    from navsim_io.geometry import wrap_angle
+    from navsim_io.pdm.trajectory import interpolate_states_us
+
+    rng = np.random.default_rng(6)
+    times_us = np.cumsum(rng.integers(50_000, 700_000, 9))
+    states = rng.normal(0.0, 3.0, (4, 9, 11))
+    states[..., 2] = np.cumsum(rng.uniform(-4.0, 4.0, (4, 9)), axis=-1)  # jumps across +-pi
+    states[0, 2:5, 2] = (0.0, np.pi, 0.0)  # differences of exactly +-pi: the ambiguous boundary
+    sample_us = np.concatenate([[times_us[0]], rng.integers(times_us[0], times_us[-1], 60), [times_us[-1]]])
+    hi = np.clip(np.searchsorted(times_us, sample_us, side="right"), 1, len(times_us) - 1)
+    frac = (sample_us - times_us[hi - 1]) / (times_us[hi] - times_us[hi - 1])
+    values = states.copy()
+    values[..., 2] = np.unwrap(states[..., 2], axis=-1)
+    expected = values[:, hi - 1] + (values[:, hi] - values[:, hi - 1]) * frac[:, None]
+    expected[..., 2] = wrap_angle(expected[..., 2])
+    np.testing.assert_array_equal(interpolate_states_us(times_us, states, sample_us), expected)
+    np.testing.assert_array_equal(interpolate_states_us(times_us, states[1], sample_us), expected[1])
+
+
+def test_footprint_corners_equal_geometry_box_corners_bit_for_bit():
+    from navsim_io.geometry import box_corners
+
+    states = np.random.default_rng(7).normal(0.0, 10.0, (3, 41, 11))
+    x, y, heading = states[..., 0], states[..., 1], states[..., 2]
+    cx, cy = x + ego.REAR_AXLE_TO_CENTER * np.cos(heading), y + ego.REAR_AXLE_TO_CENTER * np.sin(heading)
+    coords = ego.footprint_coords(states)
+    np.testing.assert_array_equal(coords[..., :4, :], box_corners(cx, cy, heading, ego.LENGTH, ego.WIDTH))
+    np.testing.assert_array_equal(coords[..., ego.CENTER, :], np.stack([cx, cy], axis=-1))

@@ -12,8 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from navsim_io.geometry import box_corners, wrap_angle
+from navsim_io.geometry import wrap_angle
+from navsim_io.pdm.corners import box_points
+from navsim_io.pdm.unwrap import unwrap_correction
 from navsim_io.pdm.world import AGENT_TYPES, AgentTracks
 
 SIGHTING_INTERVAL_S = 0.5
@@ -44,89 +47,92 @@ class Observation:
                            self.first_speed[keep])
 
 
-def _interp_columns(values: np.ndarray, seen_times: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                    t: np.ndarray) -> np.ndarray:
-    """np.interp of every track at once: values (F, N, D) at sighting times, lo/hi (K, N) the bracketing
-    sightings of step times t (K,) (lo == hi at a sighting or at the last one): NumPy's arithmetic, same bits."""
-    n = np.arange(values.shape[1])
-    v_lo, v_hi = values[lo, n], values[hi, n]  # (K, N, D)
-    x_lo, x_hi = seen_times[lo][..., None], seen_times[hi][..., None]
-    exact = (x_lo == t[:, None, None]) | (lo == hi)[..., None]
-    span = np.where(exact, 1.0, x_hi - x_lo)
-    out = (v_hi - v_lo) / span * (t[:, None, None] - x_lo) + v_lo
-    return np.where(exact, v_lo, out)
+@njit(cache=True)
+def _interp(v_lo: float, v_hi: float, x_lo: float, x_hi: float, t: float, exact: bool) -> float:
+    """np.interp's arithmetic between two sightings (the left value at a sighting itself)."""
+    return v_lo if exact else (v_hi - v_lo) / (x_hi - x_lo) * (t - x_lo) + v_lo
 
 
-def _unwrap_sightings(heading: np.ndarray, seen: np.ndarray, last_seen: np.ndarray) -> np.ndarray:
-    """np.unwrap of each track's headings over its own sightings (F, N), in place at the sighting frames.
+@njit(cache=True)
+def _interpolate_tracks(boxes, velocities, seen, is_agent, sighting_times, step_times):
+    """Present (K, N), boxes (K, N, 5) and first-appearance velocity (N, 2) of tracks seen at least once.
 
-    The same steps as np.unwrap on the compacted sequence: each sighting's difference to the previous sighting,
-    its correction, and their running sum (the unseen frames add exact zeros to it).
+    Per step, the last sighting at or before it and the next one after it, as `np.interp` over the track's own
+    sightings picks them; the heading is np.unwrap'ped over the sightings and left unwrapped here (a track seen
+    once keeps its logged heading).
     """
-    previous = np.vstack([np.full((1, heading.shape[1]), -1), last_seen[:-1]])
-    counted = seen & (previous >= 0)
-    dd = np.where(counted, heading - np.take_along_axis(heading, np.maximum(previous, 0), axis=0), 0.0)
-    ddmod = np.mod(dd + np.pi, 2.0 * np.pi) - np.pi
-    ddmod = np.where((ddmod == -np.pi) & (dd > 0), np.pi, ddmod)
-    correction = np.where(counted & (np.abs(dd) >= np.pi), ddmod - dd, 0.0)
-    return heading + np.cumsum(correction, axis=0)
+    frames, num_tracks = seen.shape
+    num_steps = step_times.shape[0]
+    present = np.zeros((num_steps, num_tracks), np.bool_)
+    out = np.zeros((num_steps, num_tracks, 5))
+    first_velocity = np.zeros((num_tracks, 2))
+    step_frame = np.searchsorted(sighting_times, step_times, side="right") - 1  # the frame at or before a step
+    last_seen, next_seen = np.empty(frames, np.int64), np.empty(frames + 1, np.int64)
+    values = np.empty((frames, 5))  # x, y, unwrapped heading, vx, vy
+    for n in range(num_tracks):
+        previous, correction, count = -1, 0.0, 0
+        for f in range(frames):
+            if seen[f, n]:
+                if previous >= 0:
+                    correction += unwrap_correction(boxes[f, n, 2] - boxes[previous, n, 2])
+                previous, count = f, count + 1
+            last_seen[f] = previous
+            values[f, 0], values[f, 1], values[f, 2] = boxes[f, n, 0], boxes[f, n, 1], boxes[f, n, 2] + correction
+            values[f, 3] = velocities[f, n, 0] if is_agent[n] else 0.0
+            values[f, 4] = velocities[f, n, 1] if is_agent[n] else 0.0
+        next_seen[frames] = frames
+        for f in range(frames - 1, -1, -1):
+            next_seen[f] = f if seen[f, n] else next_seen[f + 1]
+        first, last = next_seen[0], last_seen[frames - 1]
+        found_first = False
+        for k in range(num_steps):
+            t, sf = step_times[k], step_frame[k]
+            if count == 1:  # seen once: present and frozen at every step
+                lo = hi = first
+            else:
+                lo = last_seen[sf] if sf >= 0 else -1
+                hi = next_seen[sf + 1] if sf + 1 < frames else frames
+                if hi >= frames:  # past the last sighting: hold (only reached at the last one)
+                    hi = lo
+                if sf < 0 or lo < 0 or not t <= sighting_times[last]:
+                    continue
+            present[k, n] = True
+            exact = sighting_times[lo] == t or lo == hi
+            if count == 1:
+                out[k, n] = boxes[first, n, :5]
+            else:
+                for d in range(3):
+                    out[k, n, d] = _interp(values[lo, d], values[hi, d], sighting_times[lo], sighting_times[hi],
+                                           t, exact)
+                out[k, n, 3], out[k, n, 4] = boxes[first, n, 3], boxes[first, n, 4]
+            if not found_first:
+                found_first = True
+                for d in range(2):
+                    first_velocity[n, d] = _interp(values[lo, 3 + d], values[hi, 3 + d], sighting_times[lo],
+                                                   sighting_times[hi], t, exact)
+    return present, out, first_velocity
 
 
 def interpolate_observation(agents: AgentTracks, horizon_s: float) -> Observation:
     """10 Hz observation over [0, horizon_s] from the 2 Hz sightings, as `_interpolate_gt_observation` does.
 
-    All tracks at once: each step takes the last sighting at or before it and the next one after it (gaps are
-    bridged linearly between sightings), exactly as `np.interp` over a track's own sightings would.
+    Tracks never seen within the horizon are dropped; the interpolation is compiled, the trigonometry (heading
+    wrap, corners) stays NumPy's.
     """
     num_sightings = int(round(horizon_s / SIGHTING_INTERVAL_S)) + 1
     sighting_times = np.arange(num_sightings, dtype=float) * SIGHTING_INTERVAL_S
     step_times = np.arange(int(horizon_s / STEP_S) + 1, dtype=float) * STEP_S
-    num_tracks = agents.num_tracks
     frames = min(num_sightings, agents.num_frames)
-    if frames == 0 or num_tracks == 0:
-        return Observation([], [], np.zeros((len(step_times), 0), bool), np.zeros((len(step_times), 0, 5)),
-                           np.zeros((len(step_times), 0, 4, 2)), np.zeros(0, bool), np.zeros(0))
     seen = agents.present[:frames].astype(bool)
-    keep = seen.any(axis=0)
-    is_agent = np.array([t in AGENT_TYPES for t in agents.types], dtype=bool)
-    frame_idx = np.arange(frames)
-    # Last sighting at or before each frame (forward fill), first sighting after it (backward fill).
-    last_seen = np.maximum.accumulate(np.where(seen, frame_idx[:, None], -1), axis=0)
-    next_seen = np.minimum.accumulate(np.where(seen, frame_idx[:, None], frames)[::-1], axis=0)[::-1]
-    first, last = next_seen[0], last_seen[-1]
-    times = sighting_times[:frames]
-    # Per step, the frame at or before it (by the same float comparison np.interp makes).
-    step_frame = np.searchsorted(times, step_times, side="right") - 1
-    valid_step = step_frame >= 0
-    step_frame = np.clip(step_frame, 0, frames - 1)
-    lo = last_seen[step_frame]  # (K, N), -1 before the first sighting
-    after = np.minimum(step_frame + 1, frames - 1)
-    hi = np.where((step_frame + 1 < frames)[:, None], next_seen[after], frames)
-    hi = np.where(hi >= frames, lo, hi)  # past the last sighting: hold (only reached at the last one)
-    single = seen.sum(axis=0) == 1
-    inside = valid_step[:, None] & (lo >= 0) & (step_times[:, None] <= times[np.maximum(last, 0)][None])
-    present = np.where(single[None], keep[None], inside & keep[None])
-    lo, hi = np.where(single[None], first[None], np.maximum(lo, 0)), np.where(single[None], first[None], hi)
-    lo, hi = np.where(present, lo, 0), np.where(present, hi, 0)
-
-    boxes = np.zeros((len(step_times), num_tracks, 5))
-    first_box = agents.boxes[np.minimum(first, frames - 1), np.arange(num_tracks)]  # size: first sighting
-    unwrapped = _unwrap_sightings(agents.boxes[:frames, :, 2], seen, last_seen)
-    vel = np.where(is_agent[None, :, None], agents.velocities[:frames], 0.0)
-    values = np.concatenate([agents.boxes[:frames, :, :2], unwrapped[..., None], vel], axis=-1)  # (F, N, 5)
-    interpolated = _interp_columns(values, times, lo, hi, step_times)
-    boxes[..., :2] = interpolated[..., :2]
-    boxes[..., 2] = wrap_angle(interpolated[..., 2])
-    boxes[..., 3] = first_box[:, 3]
-    boxes[..., 4] = first_box[:, 4]
-    velocities = interpolated[..., 3:]
-    boxes = np.where(single[None, :, None], first_box[None, :, :5], boxes)  # seen once: frozen, heading as logged
-    boxes = np.where(present[..., None], boxes, 0.0)
-    velocities = np.where(present[..., None], velocities, 0.0)
-
-    first_step = np.argmax(present, axis=0)
-    first_velocity = velocities[first_step, np.arange(num_tracks)]
-    corners = box_corners(boxes[..., 0], boxes[..., 1], boxes[..., 2], boxes[..., 3], boxes[..., 4])
-    obs = Observation(list(agents.tokens), list(agents.types), present, boxes, corners, is_agent,
-                      np.hypot(first_velocity[:, 0], first_velocity[:, 1]))
-    return obs.without(~keep)
+    kept = np.flatnonzero(seen.any(axis=0))
+    is_agent = np.array([agents.types[n] in AGENT_TYPES for n in kept], dtype=bool)
+    present, boxes, first_velocity = _interpolate_tracks(
+        np.ascontiguousarray(agents.boxes[:frames, kept], dtype=np.float64),
+        np.ascontiguousarray(agents.velocities[:frames, kept], dtype=np.float64), np.ascontiguousarray(seen[:, kept]),
+        is_agent, sighting_times[:frames], step_times)
+    multi = seen[:, kept].sum(axis=0) > 1
+    boxes[:, multi, 2] = wrap_angle(boxes[:, multi, 2])
+    corners = box_points(boxes[..., 0], boxes[..., 1], np.cos(boxes[..., 2]), np.sin(boxes[..., 2]), boxes[..., 3],
+                         boxes[..., 4])
+    return Observation([agents.tokens[n] for n in kept], [agents.types[n] for n in kept], present, boxes, corners,
+                       is_agent, np.hypot(first_velocity[:, 0], first_velocity[:, 1]))

@@ -1,6 +1,6 @@
 """NAVSIM's batched LQR trajectory tracker (docs/pdm_score.md, 'LQR tracker').
 
-The reference poses are first fitted (batched numpy) with regularised least squares to a velocity and a curvature
+The reference poses are first fitted (batched) with regularised least squares to a velocity and a curvature
 profile; at every step a one-step longitudinal LQR picks the acceleration and a 10-step lateral LQR the steering
 rate (`lqr_command`, compiled with numba because the closed loop is sequential in time).
 """
@@ -29,12 +29,49 @@ STOPPING_PROPORTIONAL_GAIN = 0.5
 STOPPING_VELOCITY = 0.2
 
 
-def _integrate_profile(initial: np.ndarray, derivatives: np.ndarray, dt: float) -> np.ndarray:
-    """[initial, initial + dt*d0, ...]: (B,) and (B, K) -> (B, K + 1)."""
-    profile = np.empty((derivatives.shape[0], derivatives.shape[1] + 1))
-    profile[:, 0] = 0.0
-    np.cumsum(derivatives * dt, axis=-1, out=profile[:, 1:])
-    return initial[:, None] + profile
+@njit(cache=True)
+def _integrate_profile(solution, dt: float):
+    """[x0, x0 + dt*d0, x0 + (dt*d0 + dt*d1), ...] of each row (x0, d0, d1, ...): (B, K + 1) -> (B, K + 1).
+
+    NumPy's x0 + [0, cumsum(d * dt)] step by step, signed zeros included.
+    """
+    profile = np.empty_like(solution)
+    for b in range(solution.shape[0]):
+        profile[b, 0] = solution[b, 0] + 0.0
+        total = 0.0
+        for k in range(1, solution.shape[1]):
+            step = solution[b, k] * dt
+            total = step if k == 1 else total + step
+            profile[b, k] = solution[b, 0] + total
+    return profile
+
+
+@njit(cache=True)
+def _velocity_fit_rhs(diffs, cos_heading, sin_heading, dt: float, dt2: float):
+    """A^T y of the velocity fit (B, m): the along-heading displacements summed from the end (suffix sums)."""
+    out = np.empty(cos_heading.shape)
+    for b in range(out.shape[0]):
+        suffix = 0.0
+        for j in range(out.shape[1] - 1, -1, -1):
+            along = cos_heading[b, j] * diffs[b, j, 0] + sin_heading[b, j] * diffs[b, j, 1]
+            suffix = along if j == out.shape[1] - 1 else suffix + along
+            out[b, j] = (dt if j == 0 else dt2) * suffix
+    return out
+
+
+@njit(cache=True)
+def _curvature_design(velocity, dt: float, dt2: float):
+    """C (B, m, m) of the curvature fit: column 0 = v_j dt, C[j, i] = v_j dt^2 for 1 <= i <= j, else 0."""
+    batch, m = velocity.shape
+    c_mat = np.zeros((batch, m, m))
+    for b in range(batch):
+        for j in range(m):
+            c_mat[b, j, 0] = velocity[b, j] * dt
+            if j > 0:
+                scaled = velocity[b, j] * dt2
+                for i in range(1, m):
+                    c_mat[b, j, i] = (1.0 if i <= j else 0.0) * scaled  # the lower-triangle mask times v dt^2
+    return c_mat
 
 
 @lru_cache(maxsize=8)
@@ -55,34 +92,38 @@ def _velocity_fit_operator(m: int, dt: float) -> np.ndarray:
     return np.linalg.pinv(a_x.T @ a_x + JERK_PENALTY * (r_mat.T @ r_mat))
 
 
+@lru_cache(maxsize=8)
+def _curvature_penalty(m: int) -> np.ndarray:
+    """Q of the curvature fit: the curvature-rate penalty, and a tiny one on the initial curvature."""
+    q_mat = CURVATURE_RATE_PENALTY * np.eye(m)
+    q_mat[0, 0] = INITIAL_CURVATURE_PENALTY
+    return q_mat
+
+
 def fit_velocity_curvature_profiles(poses: np.ndarray, dt: float = DISCRETIZATION_TIME):
-    """Velocity and curvature profiles (B, M) of reference poses (B, M + 1, 3) (nuPlan's least-squares fits)."""
-    batch, num_poses = poses.shape[:2]
-    m = num_poses - 1
+    """Velocity and curvature profiles (B, M) of reference poses (B, M + 1, 3) (nuPlan's least-squares fits).
+
+    The element-wise parts are compiled; the trigonometry, the einsum reductions, the matmul and the solve stay
+    NumPy's calls on the same operands, so every bit is what the all-NumPy fit gave.
+    """
+    m = poses.shape[1] - 1
+    dt, dt2 = float(dt), float(dt) ** 2
     diffs = np.diff(poses, axis=1)
     dheading = wrap_angle(diffs[..., 2])
     headings = poses[:, :-1, 2]
 
-    # Velocity fit: d_j = dt * (v0 + dt * sum_{i<j} a_i) * (cos, sin)(heading_j); A^T y via suffix sums.
-    along = np.cos(headings) * diffs[..., 0] + np.sin(headings) * diffs[..., 1]  # (B, m)
-    suffix = np.cumsum(along[:, ::-1], axis=1)[:, ::-1]
-    a_t_y = np.concatenate([dt * suffix[:, :1], dt**2 * suffix[:, 1:]], axis=1)
+    # Velocity fit: d_j = dt * (v0 + dt * sum_{i<j} a_i) * (cos, sin)(heading_j).
+    a_t_y = _velocity_fit_rhs(diffs, np.cos(headings), np.sin(headings), dt, dt2)
     # einsum, not a BLAS matmul: each proposal's fit is then bit-identical whatever the batch it is scored in.
-    solution = np.einsum("bj,ij->bi", a_t_y, _velocity_fit_operator(m, float(dt)))
-    velocity = _integrate_profile(solution[:, 0], solution[:, 1:], dt)
+    velocity = _integrate_profile(np.einsum("bj,ij->bi", a_t_y, _velocity_fit_operator(m, dt)), dt)
 
     # Curvature fit: dheading_j = dt * v_j * (k0 + dt * sum_{i<j} kdot_i).
-    c_mat = np.repeat(np.tri(m)[None], batch, axis=0)
-    c_mat[:, :, 0] = velocity * dt
-    c_mat[:, 1:, 1:] *= (velocity * dt**2)[:, 1:, None]
-    q_mat = CURVATURE_RATE_PENALTY * np.eye(m)
-    q_mat[0, 0] = INITIAL_CURVATURE_PENALTY
+    c_mat = _curvature_design(velocity, dt, dt2)
     c_t = c_mat.transpose(0, 2, 1)
     c_t_y = np.einsum("bij,bj->bi", c_t, dheading)
     # NAVSIM multiplies by pinv(); an LU solve of this positive-definite system agrees to ~1e-12 and is 15x faster.
-    solution = np.linalg.solve(c_t @ c_mat + q_mat, c_t_y[..., None])[..., 0]
-    curvature = _integrate_profile(solution[:, 0], solution[:, 1:], dt)
-    return velocity, curvature
+    solution = np.linalg.solve(c_t @ c_mat + _curvature_penalty(m), c_t_y[..., None])[..., 0]
+    return velocity, _integrate_profile(solution, dt)
 
 
 def tracking_targets(velocity: np.ndarray, curvature: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
