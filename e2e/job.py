@@ -29,7 +29,7 @@ import torch
 from torch.utils.data import Subset
 
 from e2e.agents import agent_section, build_agent, resolved_agent_config
-from e2e.anchor_targets import WithAnchorScores, load_or_score, training_trajectories
+from e2e.pdm_targets import ModeScorer, WithAnchorScores, WithSceneIndex, load_or_score, training_trajectories
 from e2e.anchors import fit_anchors
 from e2e.checkpoints import load_checkpoint, load_model_state
 from e2e.data import Dataset, collate, feature_cache_root
@@ -125,14 +125,17 @@ def split_config(cfg: dict, split: str, max_scenes) -> dict:
             **{k: cfg[k] for k in ("data_root", "maps_root", "exp_root", "splits_dir")}}
 
 
-def prepare_vocabulary(cfg: dict, agent, dataset, train_idx: list[int], val_idx: list[int], seed: int,
-                       cache_dir: Path, info) -> tuple:
-    """Anchors fitted on the training scenes (installed in the agent) and, with PDM-aware scoring, the datasets
-    completed with every anchor's sub-scores (the train split's metric cache is built as the evaluator builds it;
-    under torchrun rank 0 builds and scores, the others read). Returns (train set, val set or None)."""
-    request = agent.vocabulary_request()
-    anchors = fit_anchors(training_trajectories(dataset, train_idx), request["num_anchors"], seed)
-    agent.set_anchors(torch.from_numpy(anchors))
+def prepare_training_targets(cfg: dict, agent, dataset, train_idx: list[int], val_idx: list[int], seed: int,
+                             cache_dir: Path, info) -> tuple:
+    """What `agent.training_request()` asks for: anchors fitted on the training scenes (installed in the agent)
+    and, with PDM-aware scoring, the train split's metric cache (built as the evaluator builds it; under torchrun
+    rank 0 builds, the others read) with either the anchors' sub-scores in every scene attached to the samples or
+    a scorer of the predicted modes installed in the agent. Returns (train set, val set or None)."""
+    request = agent.training_request()
+    anchors = None
+    if request["num_anchors"]:
+        anchors = fit_anchors(training_trajectories(dataset, train_idx), request["num_anchors"], seed)
+        agent.set_anchors(torch.from_numpy(anchors))
     metric = request["pdm_metric"]
     if metric is None:
         return Subset(dataset, train_idx), Subset(dataset, val_idx) if val_idx else None
@@ -140,24 +143,33 @@ def prepare_vocabulary(cfg: dict, agent, dataset, train_idx: list[int], val_idx:
                  "metric_cache": None}
     paths = resolve_paths(split_cfg)
     spec, loader = open_split(split_cfg, paths)
+    tokens = dataset.tokens
     for turn in ("main", "others"):
         if (turn == "main") == info.is_main:
             t0 = time.perf_counter()
             cache, _ = prepare_cache(split_cfg, paths, spec, loader)
-            scores = load_or_score(cache_dir / "anchor_scores", cache, dataset.tokens, anchors, metric,
-                                   workers=int(cfg["workers"]), progress=bool(cfg["progress"]) and info.is_main)
-            if info.is_main:
-                print(f"[{agent.name()}] {len(anchors)} anchors, PDM {metric} sub-scores of {len(scores.tokens)} "
-                      f"scenes ({len(scores.failed)} failed) in {time.perf_counter() - t0:.0f} s", flush=True)
+            if request["pdm_targets"] == "anchors":
+                scores = load_or_score(cache_dir / "anchor_scores", cache, tokens, anchors, metric,
+                                       workers=int(cfg["workers"]), progress=bool(cfg["progress"]) and info.is_main)
+                if info.is_main:
+                    print(f"[{agent.name()}] {len(anchors)} anchors, PDM {metric} sub-scores of "
+                          f"{len(scores.tokens)} scenes ({len(scores.failed)} failed) in "
+                          f"{time.perf_counter() - t0:.0f} s", flush=True)
         if info.enabled:
             torch.distributed.barrier()
-    tokens = dataset.tokens
-    train_set = WithAnchorScores(dataset, train_idx, tokens, scores)
-    val_set = WithAnchorScores(dataset, val_idx, tokens, scores) if val_idx else None
+    if request["pdm_targets"] == "anchors":
+        train_set = WithAnchorScores(dataset, train_idx, tokens, scores)
+        val_set = WithAnchorScores(dataset, val_idx, tokens, scores) if val_idx else None
+        reasons = scores.failed
+    else:
+        agent.set_mode_scorer(ModeScorer(cache, tokens, metric))
+        train_set = WithSceneIndex(dataset, train_idx, tokens, cache)
+        val_set = WithSceneIndex(dataset, val_idx, tokens, cache) if val_idx else None
+        reasons = cache.build_failures()
     dropped = train_set.dropped + (val_set.dropped if val_set else [])
     if dropped and info.is_main:
         print(f"[{agent.name()}] {len(dropped)} scenes left out of training: no PDM scores "
-              f"(e.g. {dropped[0]}: {scores.failed.get(dropped[0], 'not in the metric cache')})", flush=True)
+              f"(e.g. {dropped[0]}: {reasons.get(dropped[0], 'not in the metric cache')})", flush=True)
     return train_set, val_set
 
 
@@ -205,9 +217,9 @@ def train_agent(cfg: dict, agent_cfg: dict, train_cfg: dict, experiment: Experim
     if info.is_main:
         print(f"[{agent.name()}] {len(train_idx)} train / {len(val_idx)} val scenes ({len(val_logs)} of "
               f"{len(logs)} logs held out), feature cache {cache} ({cache_s:.0f} s)", flush=True)
-    if agent.vocabulary_request():
-        train_set, val_set = prepare_vocabulary(cfg, agent, dataset, train_idx, val_idx, int(train_cfg["seed"]),
-                                                cache, info)
+    if agent.training_request():
+        train_set, val_set = prepare_training_targets(cfg, agent, dataset, train_idx, val_idx,
+                                                      int(train_cfg["seed"]), cache, info)
     else:
         train_set, val_set = Subset(dataset, train_idx), Subset(dataset, val_idx) if val_idx else None
     config = {"agent": agent_cfg, "train": train_cfg,

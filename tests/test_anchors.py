@@ -1,5 +1,5 @@
 """The trajectory vocabulary (e2e.anchors), the anchors' PDM targets (navsim_io.pdm.vocabulary,
-e2e.anchor_targets) and how the anchored planner learns and selects with them."""
+e2e.pdm_targets) and how the anchored planner learns and selects with them."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ import torch
 from eval_world_fixtures import straight_poses, straight_world
 from e2e.agents import agent_from_checkpoint, build_agent
 from e2e.agents.demo.losses import planner_loss, winner_take_all_loss
-from e2e.anchor_targets import WithAnchorScores, load_or_score, scores_path
+from e2e.pdm_targets import ModeScorer, WithAnchorScores, WithSceneIndex, load_or_score, scores_path
 from e2e.anchors import anchor_distances, fit_anchors
 from e2e.checkpoints import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, save_checkpoint
 from navsim_io.pdm.metric_cache import MetricCache, save_world
@@ -63,7 +63,8 @@ def test_anchor_distances_is_the_mean_xy_distance():
     assert np.allclose(anchor_distances(anchors, trajectory), [[4.0, 5.0]])
 
 
-ANCHORED = {**CONFIG, "planner": {**CONFIG["planner"], "mode_anchors": True, "pdm_scoring": "v1.1"}}
+ANCHORED = {**CONFIG, "planner": {**CONFIG["planner"], "mode_anchors": True, "pdm_scoring": "v1.1",
+                                   "pdm_targets": "anchors"}}
 
 
 def _anchored_agent(seed: int = 0):
@@ -83,7 +84,7 @@ def test_anchors_travel_with_the_checkpoint(tmp_path):
                            "agent": "demo_e2e", "agent_config": agent.config, "model": agent.state_dict()})
     loaded = agent_from_checkpoint(path)
     assert torch.equal(loaded._planner.anchors, anchors)
-    assert agent.vocabulary_request() == {"num_anchors": 3, "pdm_metric": "v1.1"}
+    assert agent.training_request() == {"num_anchors": 3, "pdm_metric": "v1.1", "pdm_targets": "anchors"}
     with pytest.raises(ValueError, match="anchors of shape"):
         agent.set_anchors(torch.zeros(4, 8, 3))
 
@@ -122,12 +123,12 @@ def test_anchored_pdm_planner_trains_and_selects_by_predicted_score():
     assert {"pdm", "anchor"} <= set(terms)
     terms["loss"].backward()
     assert agent._planner.hybrid[-1].pdm_head[0].weight.grad.abs().sum() > 0
-    with pytest.raises(KeyError, match="anchor_scores"):
+    with pytest.raises(KeyError, match="PDM targets"):
         planner_loss(out, targets["trajectory"], anchors=agent._planner.anchors)
 
 
-def test_pdm_scoring_needs_anchors():
-    bad = {**CONFIG, "planner": {**CONFIG["planner"], "pdm_scoring": "v1.1"}}
+def test_pdm_targets_of_anchors_need_anchors():
+    bad = {**CONFIG, "planner": {**CONFIG["planner"], "pdm_scoring": "v1.1", "pdm_targets": "anchors"}}
     with pytest.raises(ValueError, match="needs 'mode_anchors'"):
         build_agent("demo_e2e", bad)
 
@@ -177,3 +178,22 @@ def test_anchor_scores_are_cached_and_attached(two_scene_cache, tmp_path):
     assert len(dataset) == 2 and dataset.dropped == ["c" * 16]
     features, targets = dataset[1]
     assert features["x"].item() == 1.0 and torch.equal(targets["anchor_scores"], torch.from_numpy(first.scores[1]))
+
+
+def test_mode_scores_are_the_evaluators_scores_of_the_predicted_modes(two_scene_cache):
+    tokens = ["a" * 16, "c" * 16, "b" * 16]  # "c" is not in the cache: left out of the dataset
+    samples = [({"x": torch.tensor([float(i)])}, {"trajectory": torch.zeros(8, 3)}) for i in range(3)]
+    dataset = WithSceneIndex(samples, [0, 1, 2], tokens, two_scene_cache)
+    assert len(dataset) == 2 and dataset.dropped == ["c" * 16]
+    assert [int(dataset[i][1]["scene_index"]) for i in range(2)] == [0, 2]
+    layers = torch.from_numpy(np.stack([_vocabulary(), _vocabulary()[::-1]])).float()  # (L=2, K=3, T, 3)
+    trajectories = torch.stack([layers, layers], dim=1)  # (L, B=2, K, T, 3)
+    scores = ModeScorer(two_scene_cache, tokens, "v1.1")(torch.tensor([0, 2]), trajectories)
+    assert scores.shape == (2, 2, 3, len(VOCABULARY_COLUMNS["v1.1"])) and scores.dtype == torch.float32
+    for b, token in enumerate(["a" * 16, "b" * 16]):
+        for layer in range(2):
+            poses = trajectories[layer, b].double().numpy()
+            rows = score_proposals(two_scene_cache.load(token), poses, "v1.1")
+            expected = [[row[c] for c in VOCABULARY_COLUMNS["v1.1"]] for row in rows]
+            assert np.allclose(scores[layer, b].numpy(), np.array(expected), atol=1e-6)
+    assert scores[1, 0, 0, 1] == 0.0 and scores[0, 0, 2, 1] == 0.0  # the off-road proposal, wherever it sits

@@ -30,7 +30,7 @@ def test_output_shapes_and_best_mode_selection(norm_first):
     out = planner(encoder_out(3), torch.randn(3, 8))
     shapes = {"trajectory": (3, 8, 3), "mode_trajectories": (3, 4, 8, 3), "mode_scores": (3, 4),
               "layer_trajectories": (2, 3, 4, 8, 3), "layer_scores": (2, 3, 4), "ts_trajectory": (3, 8, 3),
-              "m_trajectories": (3, 4, 8, 3), "m_scores": (3, 4)}
+              "m_trajectories": (3, 4, 8, 3), "m_scores": (3, 4), "selection_scores": (3, 4)}
     assert {k: tuple(v.shape) for k, v in out.items()} == shapes
     best = out["mode_scores"].argmax(1)
     torch.testing.assert_close(out["trajectory"], out["mode_trajectories"][torch.arange(3), best])

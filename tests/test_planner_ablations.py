@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from e2e.agents import build_agent
+from e2e.agents.demo.planner import perception_along
 from e2e.agents.transfuser.model import semantic_head_input, transfuser_config
 from test_demo_agent import CONFIG, ENCODER, _batch
 
@@ -45,7 +46,9 @@ PAPER = _modules(_train_one_step({})[0])
     ({"deformable_attention": False}, {"hybrid.0.deform", "bev_token_proj", "bev_fpn_proj", "bev_norm"}, set()),
     ({"hybrid_layers": 1}, {"hybrid.1"}, set()),
     ({"mode_anchors": True}, set(), {"anchor_encoder"}),
-    ({"mode_anchors": True, "pdm_scoring": "v1.1"}, set(), {"anchor_encoder", "hybrid.0.pdm_head"}),
+    ({"mode_anchors": True, "pdm_scoring": "v1.1", "pdm_targets": "anchors"}, set(),
+     {"anchor_encoder", "hybrid.0.pdm_head"}),
+    ({"perception_features": True}, set(), {"hybrid.0.perception_embedding", "hybrid.1.perception_embedding"}),
 ])
 def test_each_switch_trains_and_changes_the_modules_it_names(overrides, gone, added):
     agent, out, terms = _train_one_step(overrides)
@@ -84,3 +87,17 @@ def test_aligned_layout_needs_a_target_covering_the_area_ahead():
         transfuser_config({**ENCODER, "bev_semantic_layout": "aligned", "bev_pixel_height": 16})
     with pytest.raises(ValueError, match="bev_semantic_layout"):
         transfuser_config({**ENCODER, "bev_semantic_layout": "rotated"})
+
+
+def test_perception_along_the_waypoints_reads_the_semantic_map_and_the_nearest_detection():
+    semantic = torch.zeros(1, 7, 32, 64)
+    semantic[0, 3, 10, 40] = 1.0  # 1 m pixels: row 10 = x in [10, 11), column 40 = y in [8, 9)
+    xy = torch.tensor([[[[10.5, 8.5], [10.5, -8.5], [40.0, 0.0]]]])  # (B=1, K=1, T=3, 2)
+    agents = torch.tensor([[[13.5, 12.5, 0.0, 4.0, 2.0], [10.5, -8.5, 0.0, 4.0, 2.0]]])
+    probs = torch.tensor([[1.0, 0.25]])  # the second detection sits on waypoint 1 but is unlikely
+    out = perception_along(xy, {"semantic": semantic, "pixel_size": 1.0, "agents": agents, "agent_probs": probs})
+    assert out.shape == (1, 1, 3, 8)
+    assert out[0, 0, :, 3].tolist() == pytest.approx([1.0, 0.0, 0.0])  # the class at its pixel; 40 m: off the map
+    assert out[0, 0, :, :7].sum(-1)[1:].tolist() == pytest.approx([0.0, 0.0])
+    # distance to the nearest agent + 20 m x (1 - p), clipped at 20 m, / 20
+    assert (out[0, 0, :, 7] * 20).tolist() == pytest.approx([5.0, 15.0, 20.0])

@@ -53,15 +53,19 @@ class AbstractAgent(nn.Module, ABC):
     def get_training_callbacks(self) -> list:
         return []
 
-    def vocabulary_request(self) -> dict | None:
-        """None, or what the training job prepares before `fit` for a planner over a trajectory vocabulary:
-        {"num_anchors": K, "pdm_metric": None | "v1.1" | "v2"}: K anchors fitted on the training split
-        (e2e.anchors, installed with `set_anchors`) and, with a metric, every anchor's PDM sub-scores in every
-        training scene attached to its targets as ``anchor_scores`` (e2e.anchor_targets)."""
+    def training_request(self) -> dict | None:
+        """None, or what the training job prepares before `fit`: {"num_anchors": K, "pdm_metric": None | "v1.1"
+        | "v2", "pdm_targets": None | "anchors" | "modes"}: K > 0 anchors fitted on the training split
+        (e2e.anchors, installed with `set_anchors`); with a metric, the train split's metric cache and either every
+        anchor's PDM sub-scores in every training scene (targets' ``anchor_scores``) or a scorer of the predicted
+        modes (`set_mode_scorer`, targets' ``scene_index``) (e2e.pdm_targets)."""
         return None
 
     def set_anchors(self, anchors: torch.Tensor) -> None:
         raise NotImplementedError(f"{type(self).__name__} plans over no trajectory vocabulary")
+
+    def set_mode_scorer(self, scorer) -> None:
+        raise NotImplementedError(f"{type(self).__name__} has no PDM-aware mode scoring")
 
     def predict(self, agent_input: AgentInput) -> dict[str, torch.Tensor]:
         """Every model output for one input (eval mode, no_grad): builders -> batch of one -> forward, batch

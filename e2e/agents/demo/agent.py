@@ -76,7 +76,8 @@ class DeMoE2EAgent(AbstractAgent):
         self._transfuser_model = TransfuserEncoder(encoder_cfg)
         # TransFuser's own single-trajectory head is not used by DeMo: frozen, so neither AdamW nor DDP sees it.
         self._transfuser_model._trajectory_head.requires_grad_(False)
-        self._planner = DeMoPlanner(planner_cfg)
+        self._planner = DeMoPlanner(planner_cfg, bev_pixel_size=encoder_cfg["bev_pixel_size"])
+        self._mode_scorer = None  # training only: e2e.pdm_targets.ModeScorer (pdm_targets: modes)
 
     @property
     def config(self) -> dict:
@@ -112,9 +113,15 @@ class DeMoE2EAgent(AbstractAgent):
         agent_class, agent_box = agent_detection_loss(targets, predictions, self._config["encoder"])
         bev = bev_semantic_loss(targets, predictions)
         planner_cfg = self._config["planner"]
+        pdm_targets = targets.get("anchor_scores")
+        if planner_cfg["pdm_scoring"] != "off" and planner_cfg["pdm_targets"] == "modes":
+            if self._mode_scorer is None:
+                raise RuntimeError("demo_e2e: PDM-aware scoring of the modes needs a scorer of the training "
+                                   "scenes (set_mode_scorer; the training job installs one)")
+            pdm_targets = self._mode_scorer(targets["scene_index"], predictions["layer_trajectories"])
         plan = planner_loss(predictions, targets["trajectory"], {k: cfg[k] for k in LOSS_DEFAULTS},
                             anchors=self._planner.anchors if planner_cfg["mode_anchors"] else None,
-                            anchor_scores=targets.get("anchor_scores"))
+                            pdm_targets=pdm_targets)
         total = cfg["bev_weight"] * bev + cfg["agent_weight"] * (agent_class + agent_box) + plan.pop("loss")
         return {"loss": total, "bev_semantic": bev.detach(), "agent_class": agent_class.detach(),
                 "agent_box": agent_box.detach(), **plan,
@@ -124,16 +131,20 @@ class DeMoE2EAgent(AbstractAgent):
     def compute_loss(self, features, targets, predictions) -> torch.Tensor:
         return self.compute_loss_terms(features, targets, predictions)["loss"]
 
-    def vocabulary_request(self) -> dict | None:
-        """What the training job must prepare (see AbstractAgent.vocabulary_request)."""
+    def training_request(self) -> dict | None:
+        """What the training job must prepare (see AbstractAgent.training_request)."""
         planner = self._config["planner"]
-        if not planner["mode_anchors"]:
+        metric = None if planner["pdm_scoring"] == "off" else planner["pdm_scoring"]
+        if not planner["mode_anchors"] and metric is None:
             return None
-        metric = planner["pdm_scoring"]
-        return {"num_anchors": planner["num_modes"], "pdm_metric": None if metric == "off" else metric}
+        return {"num_anchors": planner["num_modes"] if planner["mode_anchors"] else 0, "pdm_metric": metric,
+                "pdm_targets": planner["pdm_targets"] if metric else None}
 
     def set_anchors(self, anchors: torch.Tensor) -> None:
         self._planner.set_anchors(anchors)
+
+    def set_mode_scorer(self, scorer) -> None:
+        self._mode_scorer = scorer
 
     def get_optimizers(self) -> torch.optim.Optimizer:
         """AdamW; no weight decay on 1-D parameters (biases, norms, Mamba D) and on Mamba's A_log."""

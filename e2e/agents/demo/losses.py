@@ -74,23 +74,26 @@ def winner_take_all_loss(mode_trajectories: torch.Tensor, mode_scores: torch.Ten
     return out
 
 
-def pdm_score_loss(layer_pdm_logits: torch.Tensor, anchor_scores: torch.Tensor) -> torch.Tensor:
-    """BCE of every layer's sub-score logits (L, B, K, M) on the anchors' PDM sub-scores (B, K, >= M) (the
-    vocabulary's columns in order; extra trailing columns, the total score, are not predicted)."""
-    targets = anchor_scores[..., :layer_pdm_logits.shape[-1]].to(layer_pdm_logits.dtype)
-    return F.binary_cross_entropy_with_logits(layer_pdm_logits, targets[None].expand_as(layer_pdm_logits))
+def pdm_score_loss(layer_pdm_logits: torch.Tensor, pdm_targets: torch.Tensor) -> torch.Tensor:
+    """BCE of every layer's sub-score logits (L, B, K, M) on PDM sub-scores: the anchors' (B, K, >= M), the same
+    for every layer, or each layer's own modes' (L, B, K, >= M) (the vocabulary's columns in order; extra trailing
+    columns, the total score, are not predicted)."""
+    targets = pdm_targets[..., :layer_pdm_logits.shape[-1]].to(layer_pdm_logits.dtype)
+    if targets.ndim == 3:
+        targets = targets[None]
+    return F.binary_cross_entropy_with_logits(layer_pdm_logits, targets.expand_as(layer_pdm_logits))
 
 
 def planner_loss(outputs: dict, target_trajectory: torch.Tensor, config: dict | None = None,
-                 anchors: torch.Tensor | None = None, anchor_scores: torch.Tensor | None = None) -> dict:
+                 anchors: torch.Tensor | None = None, pdm_targets: torch.Tensor | None = None) -> dict:
     """Weighted L_ts + L_m + L_final (+ anchor term, + L_pdm) from a ``DeMoPlanner`` output dict and the GT
-    trajectory (B, T, 3); ``anchors`` (K, T, 3) for anchored modes, ``anchor_scores`` (B, K, M) for PDM-aware
-    scoring. Terms of branches the planner does not have (no state / mode queries) are left out.
+    trajectory (B, T, 3); ``anchors`` (K, T, 3) for anchored modes, ``pdm_targets`` (B, K, M) or (L, B, K, M)
+    for PDM-aware scoring (see `pdm_score_loss`). Terms of branches the planner does not have (no state / mode queries) are left out.
 
     Returns the scalar ``loss`` and its parts for logging.
     """
     cfg = resolve_loss_config(config)
-    target = target_trajectory.to(outputs["mode_trajectories"].dtype)
+    target = target_trajectory.to(outputs["layer_trajectories"].dtype)
     score_args = (cfg["score_label_smoothing"], cfg["score_temperature"], anchors)
     loss = target.new_zeros(())
     parts: dict = {}
@@ -112,9 +115,9 @@ def planner_loss(outputs: dict, target_trajectory: torch.Tensor, config: dict | 
         parts["anchor"] = torch.stack(anchor_terms).mean()
         loss = loss + cfg["anchor_weight"] * parts["anchor"]
     if "layer_pdm_logits" in outputs:
-        if anchor_scores is None:
-            raise KeyError("planner_loss: PDM-aware scoring needs the targets' 'anchor_scores' (the anchors' PDM "
-                           "sub-scores, attached by e2e.anchor_targets)")
-        parts["pdm"] = pdm_score_loss(outputs["layer_pdm_logits"], anchor_scores)
+        if pdm_targets is None:
+            raise KeyError("planner_loss: PDM-aware scoring needs PDM targets (the anchors' 'anchor_scores' or the "
+                           "modes' scores, from e2e.pdm_targets)")
+        parts["pdm"] = pdm_score_loss(outputs["layer_pdm_logits"], pdm_targets)
         loss = loss + cfg["pdm_weight"] * parts["pdm"]
     return {"loss": loss, **{k: v.detach() for k, v in parts.items()}}

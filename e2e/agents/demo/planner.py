@@ -59,10 +59,18 @@ PLANNER_DEFAULTS: dict = {
     # shared by every cascade layer.
     "mode_anchors": False,
     # PDM-aware mode scoring (Hydra-MDP's idea): "off", or the metric ("v1.1" | "v2") whose sub-scores of every
-    # anchor each cascade layer learns to predict (targets from the project's scorer); the driven mode maximises
-    # log(predicted score) + selection_imitation_weight * log softmax(imitation scores). Needs mode_anchors.
+    # mode each cascade layer learns to predict (targets from the project's scorer); the driven mode maximises
+    # log(predicted score) + selection_imitation_weight * log softmax(imitation scores).
     "pdm_scoring": "off",
+    # What the PDM heads learn the scores of: "modes" = the layer's own predicted modes, scored at every training
+    # step (what is driven); "anchors" = the fixed anchors, scored once per scene (needs mode_anchors).
+    "pdm_targets": "modes",
     "selection_imitation_weight": 1.0,
+    # The score heads (imitation and PDM) also read the encoder's own perception outputs along each mode's
+    # trajectory: the predicted BEV semantic class probabilities at every waypoint and the distance from every
+    # waypoint to the nearest detected agent (both detached): what drivable-area and collision scores hinge on,
+    # handed to the heads explicitly instead of being rediscovered in the pooled features.
+    "perception_features": False,
     # Ablation switches of the paper's components (docs/model.md, 'Ablations').
     "state_queries": True,  # False: no state-consistency branch; hybrid queries = mode queries + time embedding
     "mode_queries": True,  # False: no mode-localization branch; hybrid queries = state queries + mode embeddings
@@ -71,6 +79,7 @@ PLANNER_DEFAULTS: dict = {
 }
 MOTION_PRIORS = ("none", "constant_velocity")
 TEMPORAL_MIXERS = ("mamba", "attention")
+PDM_TARGETS = ("modes", "anchors")
 STATUS_VELOCITY = slice(4, 6)  # status_feature = driving_command(4) + velocity(2) + acceleration(2), ego frame
 
 
@@ -86,9 +95,11 @@ def resolve_planner_config(config: dict | None) -> dict:
     if resolved["pdm_scoring"] not in ("off", *VOCABULARY_COLUMNS):
         raise ValueError(f"planner config 'pdm_scoring' = {resolved['pdm_scoring']!r}; known: "
                          f"{('off', *VOCABULARY_COLUMNS)}")
-    if resolved["pdm_scoring"] != "off" and not resolved["mode_anchors"]:
-        raise ValueError("planner config 'pdm_scoring' needs 'mode_anchors': true (the heads learn the scores of "
-                         "the anchors)")
+    if resolved["pdm_targets"] not in PDM_TARGETS:
+        raise ValueError(f"planner config 'pdm_targets' = {resolved['pdm_targets']!r}; known: {PDM_TARGETS}")
+    if resolved["pdm_scoring"] != "off" and resolved["pdm_targets"] == "anchors" and not resolved["mode_anchors"]:
+        raise ValueError("planner config 'pdm_targets: anchors' needs 'mode_anchors': true (the heads learn the "
+                         "scores of the anchors)")
     if not (resolved["state_queries"] or resolved["mode_queries"]):
         raise ValueError("planner config: 'state_queries' and 'mode_queries' cannot both be false")
     return resolved
@@ -97,6 +108,28 @@ def resolve_planner_config(config: dict | None) -> dict:
 def pdm_columns(metric: str) -> tuple[str, ...]:
     """The sub-scores a PDM-aware head predicts (every column the score combines; not the score itself)."""
     return tuple(c for c in VOCABULARY_COLUMNS[metric] if c != "score")
+
+
+PERCEPTION_CHANNELS = 7 + 1  # BEV semantic class probabilities + distance to the nearest detected agent
+AGENT_DISTANCE_SCALE = 20.0  # metres; distances are clipped there
+
+
+def perception_along(xy: torch.Tensor, perception: dict) -> torch.Tensor:
+    """(B, K, T, 8) perception at the waypoints xy (B, K, T, 2), ego frame: the semantic probabilities
+    ``semantic`` (B, 7, H, W), rows along x from 0, columns along y centred, ``pixel_size`` m, bilinear, zero
+    outside the map; and min over agents of (distance to the agent's centre + 20 m x (1 - its detection
+    probability)), clipped at 20 m and scaled to 0..1 (``agents`` (B, N, >=2) xy, ``agent_probs`` (B, N))."""
+    semantic, size = perception["semantic"], perception["pixel_size"]
+    b, _, h, w = semantic.shape
+    u = 2.0 * (xy[..., 1] / size + w / 2) / w - 1.0  # grid_sample x indexes columns (ego y)
+    v = 2.0 * (xy[..., 0] / size) / h - 1.0
+    grid = torch.stack([u, v], dim=-1).flatten(1, 2)[:, :, None]  # (B, K*T, 1, 2)
+    sampled = F.grid_sample(semantic, grid.to(semantic.dtype), align_corners=False).squeeze(-1)  # (B, 7, K*T)
+    sampled = sampled.transpose(1, 2).reshape(*xy.shape[:-1], semantic.shape[1])
+    gap = torch.cdist(xy.flatten(1, 2), perception["agents"][..., :2].to(xy.dtype))  # (B, K*T, N)
+    gap = gap + AGENT_DISTANCE_SCALE * (1.0 - perception["agent_probs"].to(xy.dtype))[:, None]
+    nearest = gap.min(dim=-1).values.clamp(max=AGENT_DISTANCE_SCALE) / AGENT_DISTANCE_SCALE
+    return torch.cat([sampled, nearest.view(*xy.shape[:-1], 1)], dim=-1)
 
 
 def temporal_mixer(cfg: dict, n_layers: int) -> nn.Module:
@@ -147,6 +180,8 @@ class HybridCouplingLayer(nn.Module):
         self.score_head = _mlp(c, c, 1)
         if cfg["pdm_scoring"] != "off":
             self.pdm_head = _mlp(c, c, len(pdm_columns(cfg["pdm_scoring"])))
+        if cfg["perception_features"]:
+            self.perception_embedding = _mlp(PERCEPTION_CHANNELS, c, c)
 
     def _residual(self, x: torch.Tensor, fn, norm: nn.LayerNorm) -> torch.Tensor:
         if self.norm_first:
@@ -154,7 +189,7 @@ class HybridCouplingLayer(nn.Module):
         return norm(x + self.dropout(fn(x)))
 
     def forward(self, q: torch.Tensor, interaction: torch.Tensor, dense_bev: torch.Tensor | None,
-                ref_xy: torch.Tensor):
+                ref_xy: torch.Tensor, perception: dict | None = None):
         """Returns the refined queries, trajectories (B, K, T, 3), imitation scores (B, K) and the PDM sub-score
         logits (B, K, M) (None without PDM-aware scoring)."""
         b, k, t, c = q.shape
@@ -171,7 +206,10 @@ class HybridCouplingLayer(nn.Module):
         x = self._residual(x, self.ffn, self.norm_ffn).view(b, k, t, c)
         raw = self.traj_head(x)
         trajectory = _pose(torch.cat([ref_xy.detach() + raw[..., :2], raw[..., 2:3]], dim=-1))
-        pooled = x.max(dim=2).values
+        scored = x
+        if perception is not None:
+            scored = x + self.perception_embedding(perception_along(trajectory[..., :2].detach(), perception))
+        pooled = scored.max(dim=2).values
         pdm_logits = self.pdm_head(pooled) if hasattr(self, "pdm_head") else None
         return x, trajectory, self.score_head(pooled).squeeze(-1), pdm_logits
 
@@ -186,10 +224,11 @@ class DeMoPlanner(nn.Module):
     (with mode queries), and with PDM-aware scoring ``layer_pdm_logits`` (L, B, K, M) and ``pdm_predicted`` (B, K).
     """
 
-    def __init__(self, config: dict | None = None):
+    def __init__(self, config: dict | None = None, bev_pixel_size: float = 0.25):
+        """``bev_pixel_size``: metres per pixel of the encoder's BEV semantic map (perception_features only)."""
         super().__init__()
         cfg = resolve_planner_config(config)
-        self.config = cfg
+        self.config, self.bev_pixel_size = cfg, bev_pixel_size
         c, heads, ffn, drop, pre = (cfg["d_model"], cfg["num_heads"], cfg["ffn_dim"], cfg["dropout"],
                                     cfg["norm_first"])
         k, t = cfg["num_modes"], cfg["num_poses"]
@@ -248,6 +287,9 @@ class DeMoPlanner(nn.Module):
         c = self.config["d_model"]
         expected = {"bev_tokens": (None, c), "agent_queries": (None, c),
                     "bev_feature_map": (self.config["bev_channels"], None, None)}
+        if self.config["perception_features"]:
+            expected.update({"bev_semantic_map": (PERCEPTION_CHANNELS - 1, None, None), "agent_states": (None, None),
+                             "agent_labels": (None,)})
         if self.config["use_ego_query"]:
             expected["trajectory_query"] = (c,)
         for key, shape in expected.items():
@@ -328,9 +370,15 @@ class DeMoPlanner(nn.Module):
 
         q_h = q_m[:, :, None] + q_s[:, None]
         ref_xy = start[..., :2]
+        perception = None
+        if self.config["perception_features"]:
+            perception = {"semantic": encoder_out["bev_semantic_map"].detach().softmax(dim=1),
+                          "pixel_size": self.bev_pixel_size,
+                          "agents": encoder_out["agent_states"].detach(),
+                          "agent_probs": encoder_out["agent_labels"].detach().sigmoid()}
         layer_trajectories, layer_scores, layer_pdm = [], [], []
         for layer in self.hybrid:
-            q_h, trajectories, scores, pdm_logits = layer(q_h, interaction, dense_bev, ref_xy)
+            q_h, trajectories, scores, pdm_logits = layer(q_h, interaction, dense_bev, ref_xy, perception)
             ref_xy = trajectories[..., :2]
             layer_trajectories.append(trajectories)
             layer_scores.append(scores)
