@@ -37,6 +37,13 @@ planner:
   bev_channels: 32
   ego_norm: true           # F_ego LayerNorm'd: raw status (m/s, one-hot) + the encoder's ego query
   motion_prior: constant_velocity   # heads predict offsets from the constant-velocity rollout (anchor prior)
+  # Chosen on navval (docs/cpu_recipe.md, 'Choices made on validation'): the modes' own PDM sub-scores, scored at
+  # every training step, train per-sub-score heads that also read the perception along each mode; the driven mode
+  # is the one with the best predicted score (imitation weight 0: 63.6 vs 61.8 with weight 1 on navval).
+  pdm_scoring: v1.1
+  pdm_targets: modes
+  perception_features: true
+  selection_imitation_weight: 0.0
 
 # Loss weights for 10 CPU epochs from scratch (the paper's equal weights: configs/demo_e2e.yaml). Measured on the
 # synthetic navtest (PDMS v1.1; ego-MLP 58.9): equal weights + this planner 52.7; agent 0.1 + score 3: 57.5;
@@ -50,8 +57,8 @@ loss:
 train:
   epochs: 10               # measured: ~40-50 s/epoch on the 864 synthetic navtrain scenes (2 shared cores); 14
                            # epochs did not score better (54.7 vs 57.5 with the same weights)
-  monitor: val/plan_ade    # best.pt by the ADE of the driven (top-scoring) trajectory, not the perception-dominated
-                           # total loss
+  monitor: val_pdms        # best.pt by the PDM score of the navval scenes after each epoch (the main job's
+  monitor_mode: max        # val_split), not by a loss
   batch_size: 16
   lr_schedule: cosine
   warmup_epochs: 0.25
