@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 from pathlib import Path
 
 import cv2
@@ -18,7 +17,7 @@ from e2e.curves import curve_panels, main as curves_main, read_epochs_csv
 from e2e.experiment import Experiment
 from e2e.training import fit, train_config
 from navsim_io.config import ConfigError
-from test_training import LinearTrajectories, TinyAgent, _config, _fresh_agent
+from test_training import LinearTrajectories, TinyAgent, _config, _fresh_agent, run_two_cpu_ranks
 
 SCORES = [0.2, 0.9, 0.5, 0.7]  # a made-up val_pdms per epoch: best at epoch 1, not the last one
 
@@ -137,12 +136,8 @@ def _ddp_worker(rank: int, world: int, port: int, root: str) -> None:
 
 
 def test_ddp_hook_runs_on_rank_0_only_and_every_rank_sees_its_values(tmp_path):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     # rank 1 raises ConfigError (monitor not logged) unless rank 0 sends it the hook's values
-    torch.multiprocessing.start_processes(_ddp_worker, args=(2, port, str(tmp_path)), nprocs=2, join=True,
-                                          start_method="fork")
+    run_two_cpu_ranks(_ddp_worker, tmp_path)
     assert sorted(p.name for p in tmp_path.glob("hook_*")) == ["hook_rank0_epoch0", "hook_rank0_epoch1"]
     assert load_checkpoint(tmp_path / "checkpoints" / "best.pt")["epoch"] == 1
     assert len(list((tmp_path / "logs" / "tensorboard").iterdir())) == 1  # rank 0 alone writes events

@@ -56,7 +56,7 @@ def test_protocol_over_seeds_with_an_anchored_pdm_aware_planner(tiny_world, tmp_
     mean ± std over seeds on the validation and test splits and the paired difference to the matched TransFuser."""
     from tools import bench_planners
 
-    root, data, _ = tiny_world
+    _, data, _ = tiny_world
     config = tmp_path / "anchored.yaml"
     config.write_text(yaml.safe_dump({"agent": "demo_e2e", "encoder": ENCODER,
                                       "planner": {**PLANNER, "mode_anchors": True, "pdm_scoring": "v1.1"},

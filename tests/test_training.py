@@ -287,13 +287,17 @@ def _ddp_worker(rank: int, world: int, port: int, root: str) -> None:
     torch.distributed.destroy_process_group()
 
 
-def test_ddp_two_cpu_processes_stay_in_sync(tmp_path):
+def run_two_cpu_ranks(worker, root) -> None:
+    """worker(rank, world, port, root) in two forked processes on a free local port (fork: the workers inherit the
+    imported modules; spawn would re-import torch and the test module, ~20 s)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    # fork: the workers inherit the imported modules (spawn would re-import torch and the test module: ~20 s)
-    torch.multiprocessing.start_processes(_ddp_worker, args=(2, port, str(tmp_path)), nprocs=2, join=True,
-                                          start_method="fork")
+    torch.multiprocessing.start_processes(worker, args=(2, port, str(root)), nprocs=2, join=True, start_method="fork")
+
+
+def test_ddp_two_cpu_processes_stay_in_sync(tmp_path):
+    run_two_cpu_ranks(_ddp_worker, tmp_path)
     a, b = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
     assert all(torch.equal(a[k], b[k]) for k in a)  # gradients were all-reduced: replicas identical
     state = load_checkpoint(tmp_path / "checkpoints" / "last.pt")

@@ -120,7 +120,7 @@ def perception_along(xy: torch.Tensor, perception: dict) -> torch.Tensor:
     outside the map; and min over agents of (distance to the agent's centre + 20 m x (1 - its detection
     probability)), clipped at 20 m and scaled to 0..1 (``agents`` (B, N, >=2) xy, ``agent_probs`` (B, N))."""
     semantic, size = perception["semantic"], perception["pixel_size"]
-    b, _, h, w = semantic.shape
+    h, w = semantic.shape[-2:]
     u = 2.0 * (xy[..., 1] / size + w / 2) / w - 1.0  # grid_sample x indexes columns (ego y)
     v = 2.0 * (xy[..., 0] / size) / h - 1.0
     grid = torch.stack([u, v], dim=-1).flatten(1, 2)[:, :, None]  # (B, K*T, 1, 2)
@@ -356,7 +356,7 @@ class DeMoPlanner(nn.Module):
             q_m = q_m + self.anchor_encoder(anchors[..., :2].flatten(1) / self.config["bev_range"])[None]
             start = anchors[None].expand(b, -1, -1, -1)
         else:
-            start = out["ts_trajectory"] if "ts_trajectory" in out else prior
+            start = out.get("ts_trajectory", prior)
             start = start[:, None].expand(-1, k, -1, -1)
         if self.config["mode_queries"]:
             for block in self.mode_cross:
