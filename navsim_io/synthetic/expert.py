@@ -23,9 +23,11 @@ import numpy as np
 
 from navsim_io import vehicle
 from navsim_io.synthetic import polyline as pl
+from navsim_io.synthetic.idm import idm_acceleration
+from navsim_io.synthetic.lane_change import lane_occupants, smooth_offset
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import Town
-from navsim_io.synthetic.traffic import AgentState, idm_acceleration, lead_on_path, red_light_gap
+from navsim_io.synthetic.traffic import AgentState, lead_on_path, red_light_gap
 
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = vehicle.LENGTH, vehicle.WIDTH, vehicle.HEIGHT  # nuPlan's Chrysler Pacifica
 REAR_AXLE_TO_CENTER = vehicle.REAR_AXLE_TO_CENTER
@@ -95,8 +97,7 @@ class Expert:
 
     # ----------------------------------------------------------------------------------------------- geometry
     def lateral(self, t: float) -> float:
-        tau = (t - self.lc_start) / LANE_CHANGE_S
-        lc = self.offset0 * 0.5 * (1.0 + np.cos(np.pi * tau)) if 0.0 <= tau < 1.0 else 0.0
+        lc, _ = smooth_offset(self.offset0, (t - self.lc_start) / LANE_CHANGE_S)
         amp, period, phase = self.wobble
         return lc + self.lane_offset + amp * np.sin(2 * np.pi * t / period + phase)
 
@@ -128,7 +129,8 @@ class Expert:
                 self.path.append(fid)
 
     def _gap_free(self, lane_fid: int, agents: AgentState) -> bool:
-        """No agent next to the ego on the target lane, from 12 m behind to 18 m ahead (or more if fast)."""
+        """No agent on (or moving into) the target lane next to the ego, from 12 m behind to 10 m ahead (more if
+        fast)."""
         lane = self.town.lanes[lane_fid]
         if len(agents.ids) == 0:
             return True
@@ -136,12 +138,10 @@ class Expert:
         near = np.linalg.norm(agents.xy - ego_xy, axis=1) < 45.0
         if not np.any(near):
             return True
-        s_ego, _ = pl.project(lane.centerline, lane.s, ego_xy[None])
-        s_ag, lat = pl.project(lane.centerline, lane.s, agents.xy[near])
-        ahead = s_ag - s_ego[0]
+        ahead, occupying = lane_occupants(lane, ego_xy, agents.xy[near], agents.heading[near], agents.speed[near])
         behind_room = 12.0 + self.v * 1.0
         ahead_room = 10.0 + self.v * 1.0
-        conflict = (np.abs(lat) < lane.width / 2 + 0.9) & (ahead > -behind_room) & (ahead < ahead_room)
+        conflict = occupying & (ahead > -behind_room) & (ahead < ahead_room)
         return not bool(np.any(conflict))
 
     def _change_to(self, target: int, t: float) -> None:

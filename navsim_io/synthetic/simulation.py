@@ -12,17 +12,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from navsim_io.geometry import rotate_vectors, wrap_angle
-from navsim_io.synthetic.expert import (EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER, Expert,
-                                        plan_lanes, plan_route)
+from navsim_io.synthetic import polyline as pl
+from navsim_io.synthetic.expert import (EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH, FRONT_LENGTH, REAR_AXLE_TO_CENTER,
+                                        Expert, plan_lanes, plan_route)
+from navsim_io.synthetic.lane_change import CUT_IN_GAP
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import Town
-from navsim_io.synthetic.traffic import Vehicle, agent_state, draw_size, spawn_traffic
+from navsim_io.synthetic.traffic import Traffic, Vehicle, agent_state, draw_size, spawn_traffic
 
 DT = 0.25
 STEPS_PER_FRAME = 2
 WARMUP_S = 3.0
 RECORD_RADIUS = 90.0
 LIGHT_RADIUS = 100.0
+CUT_IN_ROOM = 60.0  # m of the start lane ahead of the ego a cut-in log needs
 
 
 @dataclass
@@ -33,6 +36,12 @@ class TrafficConfig:
     lead_brake_prob: float = 0.6     # ... that brakes hard at some point
     brake_prob: float = 0.08         # any other vehicle that brakes hard once
     start_stopped_prob: float = 0.15
+    # a cutter spawned beside the ego (where its start lane has a neighbour); off by default: without traffic lane
+    # changes cutters rarely find their gap (0.3 % of navtest at 0.6) while costing the expert (docs/synthetic_world.md)
+    cut_in_prob: float = 0.0
+    # MOBIL lane changes of all traffic: off by default, they cost the expert 3-4 PDMS points it cannot yet avoid
+    # (docs/synthetic_world.md, 'Lane changes and cut-ins')
+    lane_changes: bool = False
 
 
 @dataclass
@@ -79,8 +88,11 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
             veh.brake_at = float(rng.uniform(0.0, duration))
             veh.brake_decel = float(rng.uniform(3.0, 6.0))
             veh.brake_hold = float(rng.uniform(0.5, 3.0))
+    # a cut-in needs a neighbour lane and room before the junction
+    cut_in = cfg.cut_in_prob > 0 and rng.random() < cfg.cut_in_prob and \
+        (lane.left is not None or lane.right is not None) and lane.length - start_s > CUT_IN_ROOM  # no draw when off
     if rng.random() < cfg.lead_prob:
-        gap = float(rng.uniform(14.0, 40.0))
+        gap = float(rng.uniform(30.0, 45.0) if cut_in else rng.uniform(14.0, 40.0))  # room for the cutter
         lead_s = start_s + gap
         lead_xy = ego.path.pose(lead_s)[:2]
         traffic.vehicles = [v for v in traffic.vehicles if np.linalg.norm(v.pose()[:2] - lead_xy) > 10.0]
@@ -95,6 +107,10 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
             lead.brake_speed = 0.0 if rng.random() < 0.7 else float(rng.uniform(1.0, 4.0))
             lead.brake_hold = float(rng.uniform(1.0, 4.0))
         traffic.vehicles.append(lead)
+    if cut_in:
+        _add_cutter(town, rng, token, traffic, ego)
+    for veh in traffic.vehicles:
+        veh.mobil = cfg.lane_changes
 
     n_steps = int(round(duration / DT))
     first_record = int(round(WARMUP_S / DT))
@@ -105,7 +121,7 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
         ego_pose = ego.pose(t)
         poses.append(ego_pose)
         if step >= first_record and (step - first_record) % STEPS_PER_FRAME == 0 and len(frames) < num_frames:
-            frames.append(_keyframe(town, ego, t, ego_pose, records, agents))
+            frames.append(_keyframe(town, ego, t, ego_pose, records, agents, traffic.vehicles))
         if len(frames) == num_frames and step > first_record + (num_frames - 1) * STEPS_PER_FRAME + 1:
             break
         ego_agent = dict(track="ego", category="vehicle", pose=_ego_center(ego_pose), speed=ego.v,
@@ -116,13 +132,46 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
     return LogTrace(town.location, list(ego.route), frames)
 
 
+def _add_cutter(town: Town, rng: np.random.Generator, token, traffic: Traffic, ego: Expert) -> None:
+    """A vehicle in a neighbour lane just ahead of the ego, driving a little faster than it along its route, that
+    cuts in from 0.5-3 s after the warm-up on, once 5-25 m ahead with a safe gap (lane_change.py)."""
+    lane = town.lanes[ego.current_lane()]
+    sides = [n for n in (lane.left, lane.right) if n is not None]
+    target = town.lanes[sides[int(rng.integers(len(sides)))]]
+    s_beside = float(pl.project(target.centerline, target.s, ego.path.pose(ego.s)[None, :2])[0][0])
+    path = LanePath(town, plan_lanes(town, target.fid, ego.route))
+    s = s_beside + float(rng.uniform(9.0, 14.0))  # its rear 3-8 m ahead of the ego's front
+    xy = path.pose(s)[:2]
+    traffic.vehicles = [v for v in traffic.vehicles if np.linalg.norm(v.pose()[:2] - xy) > 10.0]
+    ln, wd, ht = draw_size(rng, "vehicle")
+    cutter = Vehicle(token("cutter", 0), "vehicle", path, s, ego.v, ego.speed_factor + float(rng.uniform(0.03, 0.1)),
+                     ln, wd, ht, cutter=True, next_check=WARMUP_S + float(rng.uniform(0.5, 3.0)),
+                     rng=np.random.default_rng(rng.integers(2 ** 32)))
+    traffic.vehicles.append(cutter)
+
+
+def _cut_in(ego: Expert, ego_pose: np.ndarray, vehicles: list[Vehicle]) -> bool:
+    """A vehicle is changing into the ego's lane (or the next lane of its path) 5-25 m ahead of its front."""
+    i = ego.path.lane_index_at(ego.s)
+    ego_lanes = set(ego.path.lanes[i: i + 2])
+    forward = np.array([np.cos(ego_pose[2]), np.sin(ego_pose[2])])
+    for veh in vehicles:
+        if veh.lane_change is None or veh.path.lanes[veh.path.lane_index_at(veh.s)] not in ego_lanes:
+            continue
+        gap = float((veh.pose()[:2] - ego_pose[:2]) @ forward) - FRONT_LENGTH - veh.length / 2
+        if CUT_IN_GAP[0] <= gap <= CUT_IN_GAP[1]:
+            return True
+    return False
+
+
 def _ego_center(rear_axle_pose: np.ndarray) -> np.ndarray:
     p = rear_axle_pose.copy()
     p[:2] += REAR_AXLE_TO_CENTER * np.array([np.cos(p[2]), np.sin(p[2])])
     return p
 
 
-def _keyframe(town: Town, ego: Expert, t: float, ego_pose: np.ndarray, records: list[dict], agents) -> FrameState:
+def _keyframe(town: Town, ego: Expert, t: float, ego_pose: np.ndarray, records: list[dict], agents,
+              vehicles: list[Vehicle]) -> FrameState:
     near = [r for r in records if np.linalg.norm(r["pose"][:2] - ego_pose[:2]) < RECORD_RADIUS]
     lights = [(fid, town.light_state(fid, t)) for fid in town.signalled_connectors()
               if np.linalg.norm(town.lanes[fid].centerline[0] - ego_pose[:2]) < LIGHT_RADIUS]
@@ -135,6 +184,7 @@ def _keyframe(town: Town, ego: Expert, t: float, ego_pose: np.ndarray, records: 
         "red_light": bool(np.isfinite(ego.last_stop_gap) and ego.last_stop_gap < 40.0),
         "turn": lane.turn if lane.is_connector and lane.turn in ("left", "right") else "",
         "lane_change": ego.in_lane_change(t),
+        "cut_in": _cut_in(ego, ego_pose, vehicles),
         "speed": float(ego.v),
     }
     return FrameState(t=t, ego_pose=ego_pose.copy(), agents=[dict(r) for r in near], lights=lights, flags=flags)

@@ -125,7 +125,8 @@ def _lead_braking(frames: list[dict]) -> bool:
 def dataset_statistics(windows: list[dict]) -> dict:
     """Scenes, driving-command shares, speed distribution and event shares (over current frame + 4 s).
 
-    turn = the ego is on a left/right-turn lane connector of a junction; lane_change = a lane change is under way.
+    turn = the ego is on a left/right-turn lane connector of a junction; lane_change = the ego's lane change is under
+    way; cut_in = another vehicle is changing into the ego's lane 5-25 m ahead of it (simulation.py).
     """
     n = len(windows)
     if n == 0:
@@ -134,7 +135,7 @@ def dataset_statistics(windows: list[dict]) -> dict:
     speeds = np.array([w["current"]["speed"] for w in windows])
     hist = np.histogram(speeds, bins=SPEED_BINS)[0] / n
     events = {"braking_or_stopped_lead": 0, "braking_lead": 0, "stopped_lead": 0, "red_light": 0, "turn": 0,
-              "heading_change_over_30deg": 0, "lane_change": 0}
+              "heading_change_over_30deg": 0, "lane_change": 0, "cut_in": 0}
     for w in windows:
         span = [w["current"]] + w["future"]
         braking = _lead_braking(span)
@@ -147,6 +148,7 @@ def dataset_statistics(windows: list[dict]) -> dict:
         headings = np.unwrap([f["pose"][2] for f in span])
         events["heading_change_over_30deg"] += bool(np.max(np.abs(headings - headings[0])) > np.radians(30))
         events["lane_change"] += any(f["lane_change"] for f in span)
+        events["cut_in"] += any(f["cut_in"] for f in span)
     return {
         "scenes": n,
         "logs": len({w["log_name"] for w in windows}),

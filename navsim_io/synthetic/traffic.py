@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from navsim_io.synthetic import lane_change as lc
 from navsim_io.synthetic import polyline as pl
+from navsim_io.synthetic.idm import idm_acceleration
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import STOP_LINE_FROM_END, Town
 
@@ -47,17 +49,6 @@ class AgentState:
     ids: list[str]
     static: np.ndarray    # (M,) bool: parked / stalled / objects, never going to move
     approaching: frozenset = frozenset()  # (node, arm) with through / right-turn traffic entering the junction
-
-
-def idm_acceleration(v: float, v0: float, gap: float, v_lead: float, a_max: float, b: float, headway: float,
-                     s0: float = 2.0) -> float:
-    """Intelligent Driver Model acceleration (Treiber et al.), gap = bumper-to-bumper distance to the leader."""
-    v0 = max(v0, 0.1)
-    free = 1.0 - (v / v0) ** 4
-    if not np.isfinite(gap):
-        return a_max * free
-    s_star = s0 + max(0.0, v * headway + v * (v - v_lead) / (2.0 * np.sqrt(a_max * b)))
-    return a_max * (free - (s_star / max(gap, 0.1)) ** 2)
 
 
 def lead_on_path(path: LanePath, s: float, half_length: float, width: float, agents: AgentState, exclude: int,
@@ -148,12 +139,37 @@ class Vehicle:
     brake_speed: float = 0.0
     hold_until: float | None = None
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    mobil: bool = False                        # changes lanes when it pays (lane_change.py)
+    cutter: bool = False                       # changes into the ego's lane in front of it (lane_change.py)
+    lane_change: lc.LaneChange | None = None   # the move under way onto the path's centreline
+    next_check: float = 0.0                    # when it next reconsiders its lane
 
     def pose(self) -> np.ndarray:
         p = self.path.pose(self.s)
-        if self.lateral:
-            p[:2] += self.lateral * np.array([-np.sin(p[2]), np.cos(p[2])])
+        lateral, h = self.lateral, p[2]
+        if self.lane_change is not None:
+            offset, slope = self.lane_change.offset(self.s)
+            lateral += offset
+            p[2] += np.arctan(slope)
+        if lateral:
+            p[:2] += lateral * np.array([-np.sin(h), np.cos(h)])
         return p
+
+    def desired_speed(self) -> float:
+        """IDM desired speed now: its factor of the lane's limit (bicycles: their own speed), slowed for curves."""
+        lane_limit = self.path.town.lanes[self.path.lanes[self.path.lane_index_at(self.s)]].speed_limit
+        return self.path.curve_speed(self.s, self.v0 * lane_limit if self.category == "vehicle" else self.v0,
+                                     3.0, 2.0)
+
+    def change_to(self, target: int, xy: np.ndarray) -> None:
+        """Start a lane change: the path becomes `target` (then a random walk), the offset decays over 3-4 s."""
+        lane = self.path.town.lanes[target]
+        s_new, lat = pl.project(lane.centerline, lane.s, xy[None])
+        self.path = LanePath(self.path.town, [target])
+        self.s = float(s_new[0])
+        self.extend()
+        distance = max(self.v, lc.MIN_SPEED) * float(self.rng.uniform(*lc.DURATION_S))
+        self.lane_change = lc.LaneChange(float(lat[0]), self.s, distance)
 
     def extend(self) -> None:
         while self.path.length - self.s < 120.0:
@@ -177,11 +193,20 @@ class Vehicle:
                 self.s += self.v * dt
                 return
         horizon = max(30.0, self.v * 4.0 + 15.0)
-        lane_limit = self.path.town.lanes[self.path.lanes[self.path.lane_index_at(self.s)]].speed_limit
-        v0 = self.path.curve_speed(self.s, self.v0 * lane_limit if self.category == "vehicle" else self.v0,
-                                   3.0, 2.0)
+        v0 = self.desired_speed()
         gap, v_lead, _ = lead_on_path(self.path, self.s, self.length / 2, self.width, agents, index, horizon)
         acc = idm_acceleration(self.v, v0, gap, v_lead, self.a_max, self.b, self.headway)
+        if self.lane_change is not None and self.lane_change.done(self.s):
+            self.lane_change = None
+        if self.category == "vehicle" and (self.mobil or self.cutter) and self.lane_change is None and \
+                t >= self.next_check:
+            self.next_check = t + lc.CHECK_EVERY_S
+            target = lc.choose_lane(self, agents, index, acc, agents.ids.index("ego") if "ego" in agents.ids
+                                    else -1)
+            if target is not None:
+                self.change_to(target, self.pose()[:2])
+                self.cutter = False
+                self.next_check = t + lc.SETTLE_S
         stop = red_light_gap(self.path, self.path.town, self.s + self.length / 2, self.v, t, horizon,
                              agents.approaching)
         if np.isfinite(stop):

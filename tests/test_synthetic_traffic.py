@@ -1,0 +1,112 @@
+"""Traffic lane changes and cut-ins of the synthetic world: the move is smooth and ends centred in the target lane,
+the MOBIL-like check takes free gaps only, a cutter enters the ego's lane ahead of it, and the simulated log shows
+the cut-in in consecutive frames' boxes with the ego following the cutter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from navsim_io.synthetic import lane_change as lc
+from navsim_io.synthetic import polyline as pl
+from navsim_io.synthetic.idm import idm_acceleration
+from navsim_io.synthetic.lanepath import LanePath
+from navsim_io.synthetic.simulation import DT, TrafficConfig, simulate_log
+from navsim_io.synthetic.town import build_town
+from navsim_io.synthetic.traffic import Vehicle, agent_state
+
+
+@pytest.fixture(scope="module")
+def town():
+    return build_town("us-ma-boston", 0)
+
+
+@pytest.fixture(scope="module")
+def two_lanes(town):
+    """The straightest long lane with a right-hand neighbour: (lane, neighbour)."""
+    lanes = [ln for ln in town.lanes.values() if not ln.is_connector and ln.right is not None and ln.length > 80]
+    lane = min(lanes, key=lambda ln: float(np.max(LanePath(town, [ln.fid]).kappa)))
+    return lane, town.lanes[lane.right]
+
+
+def _car(town, lane, s, v, **kw):
+    return Vehicle(kw.pop("track", "car"), "vehicle", LanePath(town, [lane.fid]), s, v, 1.0, 4.6, 1.9, 1.6, **kw)
+
+
+def _record(veh):
+    return dict(track=veh.track, category="vehicle", pose=veh.pose(), speed=veh.v, size=(veh.length, veh.width,
+                                                                                         veh.height), static=False)
+
+
+def test_lane_change_is_smooth_and_ends_centred_in_the_target_lane(town, two_lanes):
+    lane, right = two_lanes
+    car = _car(town, lane, 10.0, 8.0)
+    car.v0 = 8.0 / lane.speed_limit  # cruising at 8 m/s
+    car.next_check = 1e9  # no further decisions: only the move itself
+    car.change_to(right.fid, car.pose()[:2])
+    poses = [car.pose()]
+    for k in range(24):  # 6 s
+        car.step(DT, k * DT, agent_state([]), -1)
+        poses.append(car.pose())
+    poses = np.array(poses)
+    _, lat = pl.project(car.path.points, car.path.s, poses[:, :2])
+    assert abs(lat[0]) > 0.8 * right.width and np.all(np.abs(lat[-4:]) < 0.02)  # moved a lane, ends centred
+    moving = np.nonzero(np.abs(np.diff(lat)) > 1e-3)[0]
+    assert lc.DURATION_S[0] - DT <= len(moving) * DT <= lc.DURATION_S[1] + DT
+    lat_acc = np.diff(lat, 2) / DT ** 2
+    assert np.max(np.abs(lat_acc)) < right.width * np.pi ** 2 / (2 * lc.DURATION_S[0] ** 2) + 0.1  # half-cosine
+    # the heading follows the motion (no sideways sliding)
+    motion = np.arctan2(np.diff(poses[:, 1]), np.diff(poses[:, 0]))
+    assert np.max(np.abs(np.angle(np.exp(1j * (motion - poses[1:, 2]))))) < 0.03
+
+
+def test_mobil_passes_a_slow_leader_only_through_a_free_gap(town, two_lanes):
+    lane, right = two_lanes
+    car = _car(town, lane, 10.0, 10.0)
+    slow = _car(town, lane, 30.0, 3.0, track="slow")
+    a_now = -1.5  # held up by the slow leader
+    free = agent_state([_record(car), _record(slow)])
+    assert lc.choose_lane(car, free, 0, a_now, -1) == right.fid
+    beside = _car(town, right, 11.0, 10.0, track="beside")
+    blocked = agent_state([_record(car), _record(slow), _record(beside)])
+    assert lc.choose_lane(car, blocked, 0, a_now, -1) is None
+    # on a free road there is nothing to gain (the keep-right bonus alone is below the threshold): it stays
+    a_free = idm_acceleration(car.v, car.desired_speed(), np.inf, 0.0, car.a_max, car.b, car.headway)
+    assert lc.choose_lane(car, agent_state([_record(car)]), 0, a_free, -1) is None
+
+
+@pytest.mark.parametrize("gap, cuts_in", [(12.0, True), (2.0, False), (40.0, False)])
+def test_cutter_enters_the_ego_lane_only_5_to_25_m_ahead_of_it(town, two_lanes, gap, cuts_in):
+    lane, right = two_lanes
+    ego = dict(track="ego", category="vehicle", pose=LanePath(town, [right.fid]).pose(20.0), speed=8.0,
+               size=(5.2, 2.3, 1.8), static=False)
+    cutter = _car(town, lane, 20.0 + 0.5 * (5.2 + 4.6) + gap, 8.0, cutter=True)
+    agents = agent_state([_record(cutter), ego])
+    assert (lc.choose_lane(cutter, agents, 0, 0.0, 1) == right.fid) == cuts_in
+
+
+def test_simulated_cut_in_shows_in_consecutive_boxes_and_the_ego_follows_the_cutter():
+    town = build_town("us-nv-las-vegas-strip", 0)  # its multi-lane roads give a cut-in within the first logs
+    cfg = TrafficConfig(cut_in_prob=1.0, lane_changes=True)
+    for index in range(6):
+        trace = simulate_log(town, np.random.default_rng([0, 1, index]), 30, lambda kind, i: f"{kind}{i}", cfg)
+        flagged = [i for i, f in enumerate(trace.frames) if f.flags["cut_in"]]
+        if flagged and 0 < flagged[0] and flagged[-1] < len(trace.frames) - 1:
+            break
+    else:
+        pytest.fail("no cut-in in 6 logs")
+    assert flagged == list(range(flagged[0], flagged[-1] + 1)) and len(flagged) >= 2  # consecutive frames
+
+    def ego_frame(frame, track):
+        box = next(a for a in frame.agents if a["track"] == track)
+        c, s = np.cos(frame.ego_pose[2]), np.sin(frame.ego_pose[2])
+        d = box["pose"][:2] - frame.ego_pose[:2]
+        return d[0] * c + d[1] * s, abs(-d[0] * s + d[1] * c)
+
+    # the ego's lead right after is the cutter: a box in every flagged frame, ahead of the ego, that moved over to
+    # the ego's heading line
+    after = trace.frames[flagged[-1] + 1]
+    cutter = after.flags["lead_track"]
+    assert cutter is not None
+    along, lateral = zip(*(ego_frame(trace.frames[i], cutter) for i in flagged + [flagged[-1] + 1]))
+    assert min(along) > 5.0 and lateral[0] - lateral[-1] > 0.5 and lateral[-1] < 1.5
