@@ -62,3 +62,4 @@ bev_pixel_size: 0.25
 bev_features_channels: 64
 bev_down_sample_factor: 4
 bev_upsample_factor: 2
+bev_semantic_layout: navsim    # navsim: the head reads the whole +-32 m map (NAVSIM's checkpoints need it); aligned: only x >= 0

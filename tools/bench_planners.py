@@ -14,6 +14,7 @@ are for reporting.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import sys
@@ -47,6 +48,19 @@ def _split_options(argv: list[str]) -> tuple[dict, list[str]]:
     return own, rest
 
 
+def _training_minutes(run_dir: Path) -> dict[str, float]:
+    """Minutes each learned agent of a seed's run trained, from its logs/epochs.csv (a rerun that reuses the
+    finished training reports 0 s in its own timings, so they are read from the logs)."""
+    logs = {"agent": run_dir / "logs" / "epochs.csv",
+            **{p.parent.parent.name: p for p in sorted(run_dir.glob("baselines/*/logs/epochs.csv"))}}
+    out = {}
+    for agent, path in logs.items():
+        if path.is_file():
+            with path.open() as handle:
+                out[agent] = sum(float(r.get("epoch_seconds") or 0.0) for r in csv.DictReader(handle)) / 60.0
+    return out
+
+
 def run(argv: list[str] | None) -> int:
     own, rest = _split_options(list(sys.argv[1:] if argv is None else argv))
     base = job_config(rest, __doc__)
@@ -74,8 +88,10 @@ def run(argv: list[str] | None) -> int:
         report["splits"][role] = {"split": split, **json.loads(json.dumps(compared, default=dataclasses.asdict))}
         texts.append(f"{role} split {split}, PDM score {metric}, seeds {own['seeds']} (mean ± std over seeds):\n"
                      f"{comparison_table(compared)}")
-    timings = [s["timings"]["total_seconds"] for s in summaries]
-    texts.append(f"main job seconds per seed: {timings}")
+    texts.append("training minutes per seed (sum of logged epoch times): " + "; ".join(
+        f"seed {seed}: " + ", ".join(f"{agent} {minutes:.1f}"
+                                     for agent, minutes in _training_minutes(root / f"{name}_seed{seed}").items())
+        for seed in own["seeds"]))
     out = root / f"{name}_protocol"
     out.mkdir(parents=True, exist_ok=True)
     text = "\n\n".join(texts)
