@@ -10,6 +10,8 @@ varies between test sets). Rows are the dicts of a per-token score CSV (`token`,
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass
 from typing import Mapping, Sequence
@@ -117,6 +119,13 @@ def compare_score_files(runs: Mapping[str, Sequence[str]], metric: str = "v1.1",
                    for agent, agent_rows in rows.items() if reference is not None and agent != reference}
     return {"metric": metric, "columns": columns, "seeds": {a: len(r) for a, r in rows.items()},
             "summary": summary, "reference": reference, "differences": differences}
+
+
+def report_payload(report: dict) -> dict:
+    """`compare_score_files`' report as plain JSON-able data (the summaries and differences as dicts)."""
+    return {**report, "summary": {a: {c: dataclasses.asdict(v) for c, v in cols.items()}
+                                  for a, cols in report["summary"].items()},
+            "differences": {a: dataclasses.asdict(d) for a, d in report["differences"].items()}}
 
 
 def comparison_table(report: dict) -> str:

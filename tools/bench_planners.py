@@ -15,7 +15,6 @@ are for reporting.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 from demo_cli import run_command
 from e2e.experiment import experiment_root, safe_experiment_name
 from e2e.job import job_config, run_job
-from navsim_io.comparison import compare_score_files, comparison_table
+from navsim_io.comparison import compare_score_files, comparison_table, report_payload
 from navsim_io.config import ConfigError, dump_config
 from navsim_io.fileio import atomic_write_bytes
 
@@ -85,7 +84,7 @@ def run(argv: list[str] | None) -> int:
         compared = compare_score_files(runs, metric=metric, reference=reference, resamples=own["resamples"],
                                        seed=own["bootstrap_seed"])
         split = summaries[0]["val_split" if role == "val" else "test_split"]
-        report["splits"][role] = {"split": split, **json.loads(json.dumps(compared, default=dataclasses.asdict))}
+        report["splits"][role] = {"split": split, **report_payload(compared)}
         texts.append(f"{role} split {split}, PDM score {metric}, seeds {own['seeds']} (mean ± std over seeds):\n"
                      f"{comparison_table(compared)}")
     texts.append("training minutes per seed (sum of logged epoch times): " + "; ".join(

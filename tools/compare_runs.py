@@ -11,12 +11,11 @@ writes the report as JSON.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
 from demo_cli import run_command
-from navsim_io.comparison import compare_score_files, comparison_table
+from navsim_io.comparison import compare_score_files, comparison_table, report_payload
 from navsim_io.config import ConfigError, parse_tool_args
 from navsim_io.fileio import atomic_write_bytes
 
@@ -46,10 +45,7 @@ def run(argv: list[str] | None) -> int:
         raise ConfigError(str(exc)) from None
     print(comparison_table(report))
     if cfg["out"]:
-        payload = {**report, "summary": {a: {c: dataclasses.asdict(s) for c, s in cols.items()}
-                                         for a, cols in report["summary"].items()},
-                   "differences": {a: dataclasses.asdict(d) for a, d in report["differences"].items()},
-                   "config": cfg}
+        payload = {**report_payload(report), "config": cfg}
         atomic_write_bytes(Path(cfg["out"]), json.dumps(payload, indent=2).encode())
         print(f"report: {cfg['out']}")
     return 0
