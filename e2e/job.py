@@ -29,11 +29,11 @@ import torch
 from torch.utils.data import Subset
 
 from e2e.agents import agent_section, build_agent, resolved_agent_config
-from e2e.pdm_targets import ModeScorer, WithAnchorScores, WithSceneIndex, load_or_score, training_trajectories
 from e2e.anchors import fit_anchors
 from e2e.checkpoints import load_checkpoint, load_model_state
 from e2e.data import Dataset, collate, feature_cache_root
 from e2e.experiment import Experiment, experiment_root
+from e2e.pdm_targets import ModeScorer, WithAnchorScores, WithSceneIndex, load_or_score, training_trajectories
 from e2e.render import render_report, select_best_worst
 from e2e.runtime import dist_info, init_runtime, seed_everything
 from e2e.training import TRAIN_DEFAULTS, fit, train_config
@@ -121,7 +121,9 @@ def split_config(cfg: dict, split: str, max_scenes) -> dict:
     """The `navsim_io.dataset` config of one split (our paths and eval settings), so that paths, loaders and
     caches are exactly the evaluator's."""
     return {**SPLIT_DEFAULTS, "split": split, "max_scenes": max_scenes, "workers": cfg["workers"],
-            "progress": cfg["progress"], "metric": cfg["eval"]["metric"], "metric_cache": cfg["eval"]["metric_cache"],
+            "progress": cfg["progress"], "metric": cfg["eval"]["metric"],
+            # eval.metric_cache names the test split's cache; every other split uses its default place
+            "metric_cache": cfg["eval"]["metric_cache"] if split == cfg["test_split"] else None,
             **{k: cfg[k] for k in ("data_root", "maps_root", "exp_root", "splits_dir")}}
 
 
@@ -139,8 +141,7 @@ def prepare_training_targets(cfg: dict, agent, dataset, train_idx: list[int], va
     metric = request["pdm_metric"]
     if metric is None:
         return Subset(dataset, train_idx), Subset(dataset, val_idx) if val_idx else None
-    split_cfg = {**split_config(cfg, cfg["train_split"], cfg["max_train_scenes"]), "metric": metric,
-                 "metric_cache": None}
+    split_cfg = {**split_config(cfg, cfg["train_split"], cfg["max_train_scenes"]), "metric": metric}
     paths = resolve_paths(split_cfg)
     spec, loader = open_split(split_cfg, paths)
     tokens = dataset.tokens
@@ -178,7 +179,6 @@ def validation_scorer(cfg: dict, agent, cache_dir: Path, info) -> ValidationPDMS
     if not cfg["val_split"] or not info.is_main:
         return None
     split_cfg = split_config(cfg, cfg["val_split"], None)
-    split_cfg["metric_cache"] = None
     paths = resolve_paths(split_cfg)
     spec, loader = open_split(split_cfg, paths, agent.get_sensor_config())
     dataset = Dataset(loader, agent.get_feature_builders(), agent.get_target_builders(), cache_path=cache_dir,
@@ -248,8 +248,6 @@ def evaluate_agents(cfg: dict, agents: list, weights: dict, experiment: Experime
 
     `weights`: agent name -> {checkpoint, epoch, step} of the learned agents (to keep resumed rows honest)."""
     split_cfg = split_config(cfg, split, cfg["eval"]["max_scenes"])
-    if split != cfg["test_split"]:
-        split_cfg["metric_cache"] = None  # eval.metric_cache names the test split's cache
     paths = resolve_paths(split_cfg)
     spec, loader = open_split(split_cfg, paths, merged_sensor_config(a.get_sensor_config() for a in agents))
     cache, _ = prepare_cache(split_cfg, paths, spec, loader)

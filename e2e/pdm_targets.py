@@ -21,8 +21,7 @@ import torch
 
 from navsim_io.fileio import atomic_write_bytes
 from navsim_io.pdm.metric_cache import MetricCache, cache_version
-from navsim_io.pdm.scorer import score_proposals
-from navsim_io.pdm.vocabulary import VOCABULARY_COLUMNS, VocabularyScores, score_vocabulary
+from navsim_io.pdm.vocabulary import VOCABULARY_COLUMNS, VocabularyScores, proposal_scores, score_vocabulary
 
 
 def training_trajectories(dataset, indices: Sequence[int]) -> np.ndarray:
@@ -115,10 +114,10 @@ class ModeScorer:
         out = np.empty((layers, batch, modes, len(self._columns)), dtype=np.float32)
         for b, index in enumerate(scene_index.tolist()):
             try:
-                rows = score_proposals(self._world(index), poses[:, b].reshape(layers * modes, *poses.shape[3:]),
-                                       self._metric)
+                scores = proposal_scores(self._world(index), poses[:, b].reshape(layers * modes, *poses.shape[3:]),
+                                         self._metric)
             except ValueError as exc:
                 raise ValueError(f"token {self._tokens[index]}: the planner's modes could not be scored as PDM "
                                  f"targets: {exc}") from exc
-            out[:, b] = np.array([[row[c] for c in self._columns] for row in rows]).reshape(layers, modes, -1)
+            out[:, b] = scores.reshape(layers, modes, -1)
         return torch.from_numpy(out).to(trajectories.device)

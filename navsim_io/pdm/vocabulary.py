@@ -35,14 +35,19 @@ class VocabularyScores:
         return VOCABULARY_COLUMNS[self.metric]
 
 
+def proposal_scores(world, proposals: np.ndarray, metric: str) -> np.ndarray:
+    """(P, M) float32 sub-scores (VOCABULARY_COLUMNS[metric], the score last) of P proposals in one world, in one
+    batched scorer call."""
+    rows = score_proposals(world, proposals, metric)
+    return np.array([[float(row[c]) for c in VOCABULARY_COLUMNS[metric]] for row in rows], dtype=np.float32)
+
+
 def _score_scene(cache: MetricCache, token: str, proposals: np.ndarray, metric: str) -> np.ndarray | str:
     """(K, M) sub-scores of the proposals in one scene, or the reason it could not be scored."""
     try:
-        rows = score_proposals(cache.load(token), proposals, metric)
+        return proposal_scores(cache.load(token), proposals, metric)
     except Exception as exc:  # noqa: BLE001 - a bad scene is reported, the others are still scored
         return describe(exc)
-    columns = VOCABULARY_COLUMNS[metric]
-    return np.array([[float(row[c]) for c in columns] for row in rows], dtype=np.float32)
 
 
 _WORKER: dict = {}
