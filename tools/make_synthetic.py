@@ -4,8 +4,9 @@
 
 preset: tiny (tests, seconds) | default (the main job's data) | large (docs/synthetic_world.md has their sizes).
 train_logs / val_logs / test_logs / frames_per_log override the preset's sizes (navval, the validation split, is
-filtered from the val logs like navtest). out defaults to the project's data dir ($DEMO_E2E_DATA or
-<repo>/data/synthetic). Same seed -> byte-identical dataset, whatever the number of workers.
+filtered from the val logs like navtest). looks=true|false / occluders=true|false turn the preset's camera looks
+and roadside occluders on or off (both off in default, on in tiny and large). out defaults to the project's data
+dir ($DEMO_E2E_DATA or <repo>/data/synthetic). Same seed -> byte-identical dataset, whatever the number of workers.
 Prints the statistics that are also stored in <out>/synthetic_dataset.json.
 """
 
@@ -27,7 +28,7 @@ ON_INTERRUPT = ("rerun the same command to generate the dataset again (the inter
                 "synthetic_dataset.partial, is never used as a dataset, and is replaced)")
 
 DEFAULTS = {"preset": "default", "seed": 0, "out": None, "workers": 2, "train_logs": None, "val_logs": None,
-            "test_logs": None, "frames_per_log": None}
+            "test_logs": None, "frames_per_log": None, "looks": None, "occluders": None}
 
 
 def _dir_size(path) -> int:
@@ -44,6 +45,7 @@ def print_statistics(meta: dict) -> None:
         print(f"  speed m/s: mean {sp['mean']:.2f}, p10 {sp['p10']:.2f}, p50 {sp['p50']:.2f}, p90 {sp['p90']:.2f}")
         print("  speed histogram: " + ", ".join(f"{k}: {100 * v:.1f}%" for k, v in sp["histogram"].items()))
         print("  scenes with: " + ", ".join(f"{k.replace('_', ' ')} {100 * v:.1f}%" for k, v in st["share"].items()))
+        print("  looks: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in st["look"].items()))
     print(f"\nnavtest filter: {meta['navtest_filter']}")
     for split, f in meta.get("filter", {}).items():
         print(f"  {split}: {f['candidates']} moving candidates, {f['constant_velocity_solved']} solved by constant "
@@ -54,10 +56,12 @@ def generate(argv) -> int:
     cfg = parse_tool_args(argv, DEFAULTS, __doc__)
     preset = tool_preset(cfg)  # every size / count checked (usage error naming the key)
     out = default_synthetic_root() if cfg["out"] is None else Path(cfg["out"])
+    switch = {True: "on", False: "off"}
     print(f"preset {preset.name}: {preset.train_logs} train + {preset.val_logs} val + {preset.test_logs} test logs x "
           f"{preset.frames_per_log} "
           f"frames, front cameras {preset.front_hw[1]}x{preset.front_hw[0]}, others {preset.other_hw[1]}x"
-          f"{preset.other_hw[0]}, LiDAR {preset.lidar.rings}x{preset.lidar.azimuth_steps} beams -> {out}")
+          f"{preset.other_hw[0]}, LiDAR {preset.lidar.rings}x{preset.lidar.azimuth_steps} beams, looks "
+          f"{switch[preset.scenery.looks]}, occluders {switch[preset.scenery.occluders]} -> {out}")
     start = time.perf_counter()
     meta = generate_dataset(out, preset, seed=cfg["seed"], workers=cfg["workers"], progress=True)
     elapsed = max(time.perf_counter() - start, 1e-9)

@@ -5,7 +5,8 @@ behind; 1920x1080 pinhole, f ~ 1545 px) scaled to the chosen resolution, so intr
 plausible for any image size. Rendering is two passes: the flat ground is looked up per pixel in the town's
 surface raster (the ray of each pixel meets z = 0 at a fixed ego-frame point, precomputed once per camera), then
 box parts are painted far to near with their visible faces shaded, which gives correct occlusion for convex,
-non-intersecting boxes.
+non-intersecting boxes. The log's look (looks.py) sets the sky, the sun of the face shading, the haze (per ground
+pixel by its ground distance, per part by its centre's distance) and the exposure / white balance of the result.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from navsim_io.geometry import relative_to_absolute_points
 from navsim_io.logs import CAMERA_CHANNELS
 from navsim_io.sensors import CameraCalibration
 from navsim_io.synthetic.ground import SURFACE_RGB, GroundRaster
+from navsim_io.synthetic.looks import DAY, Look, apply_gain
 from navsim_io.synthetic.scenery import BoxPart
 
 NAVSIM_WIDTH, NAVSIM_HEIGHT = 1920, 1080
@@ -36,12 +38,7 @@ CAMERA_MOUNTS = {
 }
 PITCH_DEG = 1.0
 
-SKY_TOP = np.array([96, 144, 206], dtype=np.float64)
-SKY_HORIZON = np.array([196, 210, 224], dtype=np.float64)
-HAZE = np.array([178, 188, 196], dtype=np.float64)
-FOG_DISTANCE = 160.0
 MAX_GROUND = 220.0
-LIGHT_DIR = np.array([0.35, 0.45, 0.82]) / np.linalg.norm([0.35, 0.45, 0.82])
 NEAR = 0.05
 
 # faces of a box as corner indices (corner index bits = 4*(x>0) + 2*(y>0) + (z>0)) and local normals
@@ -79,9 +76,10 @@ _FACE_NORMALS = np.array([n for _, n in _FACES], dtype=np.float64)
 
 
 class PreparedParts:
-    """Box parts as arrays (corners, face normals, face colours), computed once per frame for all cameras."""
+    """Box parts as arrays (corners, face normals, face colours shaded by the look's sun), computed once per frame
+    for all cameras."""
 
-    def __init__(self, parts: list[BoxPart]):
+    def __init__(self, parts: list[BoxPart], look: Look = DAY):
         self.parts = parts
         n = len(parts)
         if n == 0:
@@ -99,7 +97,7 @@ class PreparedParts:
         self.normals = np.stack([c[:, None] * nx - s[:, None] * ny, s[:, None] * nx + c[:, None] * ny,
                                  np.broadcast_to(_FACE_NORMALS[None, :, 2], (n, len(_FACES)))], axis=-1)
         self.face_centers = self.corners[:, _FACE_INDEX].mean(axis=2)                      # (P, F, 3)
-        shade = 0.5 + 0.5 * np.clip(self.normals @ LIGHT_DIR, 0.0, None)                  # (P, F)
+        shade = look.ambient + (1.0 - look.ambient) * np.clip(self.normals @ look.sun_direction(), 0.0, None)
         base = np.array([p.rgb for p in parts], dtype=np.float64)
         self.colors = base[:, None, :] * shade[..., None]
         for i, p in enumerate(parts):
@@ -140,28 +138,42 @@ class CameraRenderer:
         hit = down & (dist < MAX_GROUND)
         self.ground_index = np.nonzero(hit)[0]
         self.ground_xy = (origin[:2] + rays[hit, :2] * t[hit, None])
-        fog = (1.0 - np.exp(-dist[hit] / FOG_DISTANCE))[:, None]
-        self.clear = (1.0 - fog).astype(np.float32)
-        self.haze = (HAZE[None] * fog).astype(np.float32)
+        self.ground_distance = dist[hit]
+        self.down = down
         elevation = np.arctan2(rays[:, 2], np.linalg.norm(rays[:, :2], axis=1))
-        a = np.clip(elevation / np.radians(25.0), 0.0, 1.0)[:, None]
-        background = SKY_HORIZON * (1 - a) + SKY_TOP * a
-        background[down] = HAZE
-        self.background = background.clip(0, 255).astype(np.uint8)
+        self.sky_blend = np.clip(elevation / np.radians(25.0), 0.0, 1.0)[:, None]
+        self._per_look: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def render(self, ego_pose: np.ndarray, parts: PreparedParts | list[BoxPart]) -> np.ndarray:
-        """RGB uint8 (H, W, 3) image seen from the ego at global rear-axle pose `ego_pose`."""
+    def _look_arrays(self, look: Look) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ground clear share, ground haze colour, background) of a look's haze and sky, computed on first use
+        (keyed by those alone: a log's own exposure does not make new arrays)."""
+        key = (look.haze_rgb, look.haze_distance, look.sky_top, look.sky_horizon)
+        if key not in self._per_look:
+            haze = np.asarray(look.haze_rgb, dtype=np.float64)
+            fog = (1.0 - np.exp(-self.ground_distance / look.haze_distance))[:, None]
+            a = self.sky_blend
+            background = np.asarray(look.sky_horizon, dtype=np.float64) * (1 - a) + \
+                np.asarray(look.sky_top, dtype=np.float64) * a
+            background[self.down] = haze
+            self._per_look[key] = ((1.0 - fog).astype(np.float32), (haze[None] * fog).astype(np.float32),
+                                    background.clip(0, 255).astype(np.uint8))
+        return self._per_look[key]
+
+    def render(self, ego_pose: np.ndarray, parts: PreparedParts | list[BoxPart], look: Look = DAY) -> np.ndarray:
+        """RGB uint8 (H, W, 3) image seen from the ego at global rear-axle pose `ego_pose` in `look` (a
+        PreparedParts should be shaded with the same look)."""
         h, w = self.hw
-        img = self.background.copy()
+        clear, haze, background = self._look_arrays(look)
+        img = background.copy()
         surface = _SURFACE_F32[self.ground.lookup(relative_to_absolute_points(ego_pose, self.ground_xy))]
-        surface *= self.clear
-        surface += self.haze
+        surface *= clear
+        surface += haze
         img[self.ground_index] = surface.astype(np.uint8)
         image = img.reshape(h, w, 3)
-        self._draw_parts(image, parts if isinstance(parts, PreparedParts) else PreparedParts(parts))
-        return image
+        self._draw_parts(image, parts if isinstance(parts, PreparedParts) else PreparedParts(parts, look), look)
+        return apply_gain(image, look)
 
-    def _draw_parts(self, image: np.ndarray, prepared: PreparedParts) -> None:
+    def _draw_parts(self, image: np.ndarray, prepared: PreparedParts, look: Look) -> None:
         if len(prepared.corners) == 0:
             return
         rot, trans, k = self.calib.sensor2lidar_rotation, self.calib.sensor2lidar_translation, self.calib.intrinsics
@@ -176,8 +188,8 @@ class CameraRenderer:
                      (uv[..., 1].min(1) >= h))
         candidate = (np.any(z >= NEAR, axis=1)) & (dist < MAX_GROUND) & (on_image | ~in_front)
         visible_face = np.einsum("pfk,pfk->pf", prepared.normals, prepared.face_centers - trans) < 0
-        fog = (1.0 - np.exp(-dist / FOG_DISTANCE))[:, None, None]
-        colors = prepared.colors * (1 - fog) + HAZE * fog
+        fog = (1.0 - np.exp(-dist / look.haze_distance))[:, None, None]
+        colors = prepared.colors * (1 - fog) + np.asarray(look.haze_rgb, dtype=np.float64) * fog
         for i in sorted(np.nonzero(candidate)[0], key=lambda j: -dist[j]):
             for f in np.nonzero(visible_face[i])[0]:
                 idx = _FACE_INDEX[f]

@@ -115,7 +115,9 @@ class LidarScanner:
 
     def scan(self, ego_pose: np.ndarray, parts: list[BoxPart], rng: np.random.Generator) -> np.ndarray:
         """(6, N) float32 points x, y, z, intensity, ring, lidar_info in the ego frame."""
-        near = [p for p in parts if np.linalg.norm(p.center[:2] - LIDAR_ORIGIN[:2]) < self.spec.max_range + 5.0]
+        # a part can return a point only if its footprint's circle reaches inside the range
+        near = [p for p in parts if np.linalg.norm(p.center[:2] - LIDAR_ORIGIN[:2]) <
+                self.spec.max_range + np.hypot(*p.size[:2]) / 2]
         t_box, which = self._box_hits(near)
         t = np.minimum(self.t_ground, t_box)
         keep = np.isfinite(t) & (t < self.spec.max_range) & (rng.random(len(t)) >= self.spec.dropout)

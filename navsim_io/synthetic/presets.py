@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Callable, Mapping
 
-from navsim_io.config import ConfigError, check_float, check_int
+from navsim_io.config import ConfigError, check_bool, check_float, check_int
 from navsim_io.synthetic.lidar import LidarSpec
 from navsim_io.synthetic.simulation import TrafficConfig
 
@@ -100,6 +100,16 @@ def apply_rules(values: Any, rules: Mapping[str, Rule], source: str = "") -> dic
 
 
 @dataclass(frozen=True)
+class SceneryConfig:
+    """Camera looks (looks.py: day, overcast, dusk, fog and a per-log exposure) and roadside occluders (roadside.py:
+    buildings, walls, parked trucks). Both off by default: the default dataset is the one every published number
+    was measured on, and with them off no draw is spent on them, so it stays byte-identical."""
+
+    looks: bool = False
+    occluders: bool = False
+
+
+@dataclass(frozen=True)
 class Preset:
     name: str
     train_logs: int
@@ -111,6 +121,7 @@ class Preset:
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     jpeg_quality: int = 88
     val_logs: int = 0  # held-out trainval logs of the navval split (filtered like navtest)
+    scenery: SceneryConfig = field(default_factory=SceneryConfig)
 
     def __post_init__(self) -> None:
         """Every size and count is checked (and normalised, e.g. 30.0 -> 30) whenever a preset is built, also by
@@ -140,11 +151,12 @@ class Preset:
 # trainval logs (model choices are made there, never on navtest).
 PRESETS = {
     "tiny": Preset("tiny", 1, 1, 30, (144, 256), (36, 64), LidarSpec(rings=16, azimuth_steps=360, max_range=60.0),
-                   TrafficConfig(pedestrians=40, lane_changes=True, cut_in_prob=0.6), val_logs=1),  # tests cover them
+                   TrafficConfig(pedestrians=40, lane_changes=True, cut_in_prob=0.6), val_logs=1,
+                   scenery=SceneryConfig(looks=True, occluders=True)),  # tests cover them
     "default": Preset("default", 48, 64, 40, (270, 480), (90, 160), LidarSpec(rings=16, azimuth_steps=400,
                                                                               max_range=64.0), val_logs=16),
     "large": Preset("large", 160, 120, 60, (360, 640), (144, 256), LidarSpec(rings=32, azimuth_steps=1024),
-                    val_logs=40),
+                    val_logs=40, scenery=SceneryConfig(looks=True, occluders=True)),
 }
 
 
@@ -171,6 +183,8 @@ TOOL_RULES: dict[str, Rule] = {
     "val_logs": int_rule(0, optional=True),
     "test_logs": int_rule(1, optional=True),
     "frames_per_log": int_rule(MIN_FRAMES_PER_LOG, optional=True, why=FRAMES_WHY),
+    "looks": lambda value, name: check_bool(value, name, optional=True),
+    "occluders": lambda value, name: check_bool(value, name, optional=True),
 }
 
 
@@ -188,7 +202,10 @@ def get_preset(name: str, /, **overrides) -> Preset:
 
 def tool_preset(cfg: dict[str, Any]) -> Preset:
     """The preset tools/make_synthetic.py asks for: its keys checked against TOOL_RULES (and written back into `cfg`
-    normalised), then the logs / frames overrides applied (the result is checked against PRESET_RULES)."""
+    normalised), then the logs / frames / scenery overrides applied (the result is checked against PRESET_RULES)."""
     cfg.update(apply_rules(cfg, TOOL_RULES))
     overrides = {k: cfg[k] for k in ("train_logs", "val_logs", "test_logs", "frames_per_log") if cfg[k] is not None}
+    switches = {k: cfg[k] for k in ("looks", "occluders") if cfg[k] is not None}
+    if switches:
+        overrides["scenery"] = replace(PRESETS[cfg["preset"]].scenery, **switches)
     return get_preset(cfg["preset"], **overrides)

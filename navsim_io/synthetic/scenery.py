@@ -1,8 +1,9 @@
 """What the sensors see above the ground: every agent as coloured box parts, plus traffic-light poles and heads.
 
 Camera and LiDAR both draw from this one list (in the ego frame), so an annotated box, its pixels and its LiDAR
-returns always coincide. Vehicles are a body plus a darker glass cabin, cyclists a frame plus a rider, and the
-traffic-light head shows its current colour towards the traffic it controls.
+returns always coincide. Vehicles are a body plus a darker glass cabin (trucks, longer than TRUCK_MIN_LENGTH, a cab
+plus a cargo box), cyclists a frame plus a rider, and the traffic-light head shows its current colour towards the
+traffic it controls. Roadside buildings and walls (roadside.py) join the same list.
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ from navsim_io.geometry import absolute_to_relative_se2
 
 LAMP_RGB = {"red": (235, 40, 30), "yellow": (245, 190, 30), "green": (40, 220, 90)}
 CATEGORY_INTENSITY = {"vehicle": 45.0, "bicycle": 30.0, "pedestrian": 22.0, "traffic_cone": 80.0, "barrier": 60.0,
-                      "czone_sign": 90.0, "generic_object": 25.0, "pole": 35.0}
+                      "czone_sign": 90.0, "generic_object": 25.0, "pole": 35.0, "building": 40.0, "wall": 50.0}
+TRUCK_MIN_LENGTH = 6.0  # m: a vehicle this long is drawn as a truck (cars are at most 5.2 m)
+CARGO_RGB = (226, 226, 220)
 PALETTE = np.array([[200, 30, 35], [30, 60, 160], [230, 230, 230], [30, 30, 32], [150, 150, 155],
                     [40, 110, 60], [220, 170, 40], [120, 70, 40], [90, 120, 170]], dtype=np.float64)
 
@@ -50,6 +53,9 @@ def agent_parts(box: np.ndarray, category: str, track: str) -> list[BoxPart]:
                        np.array([ln * lf, wd * wf, (dz1 - dz0) * ht]), yaw, rgb, cat)
 
     paint = _colour(track)
+    if category == "vehicle" and ln > TRUCK_MIN_LENGTH:
+        return [part(0.0, 0.0, 0.18, 0.95, 0.9, (20, 20, 20)), part(-0.11 * ln, 0.18, 1.0, 0.76, 1.0, CARGO_RGB),
+                part(0.385 * ln, 0.18, 0.55, 0.2, 0.96, paint), part(0.38 * ln, 0.55, 0.78, 0.18, 0.9, (38, 44, 52))]
     if category == "vehicle":
         return [part(0.0, 0.12, 0.58, 1.0, 1.0, paint), part(-0.06 * ln, 0.58, 1.0, 0.62, 0.92, (38, 44, 52)),
                 part(0.0, 0.0, 0.12, 0.8, 0.9, (20, 20, 20))]

@@ -18,7 +18,7 @@ from navsim_io.synthetic.expert import (EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH, FRONT
 from navsim_io.synthetic.lane_change import CUT_IN_GAP
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import Town
-from navsim_io.synthetic.traffic import Traffic, Vehicle, agent_state, draw_size, spawn_traffic
+from navsim_io.synthetic.traffic import StaticObject, Traffic, Vehicle, agent_state, draw_size, spawn_traffic
 
 DT = 0.25
 STEPS_PER_FRAME = 2
@@ -73,8 +73,10 @@ def _choose_start(town: Town, rng: np.random.Generator) -> tuple[int, float]:
     return fid, float(rng.uniform(5.0, length - 35.0))
 
 
-def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, cfg: TrafficConfig) -> LogTrace:
-    """Simulate `num_frames` keyframes; `token(kind, i)` names tracks deterministically."""
+def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, cfg: TrafficConfig,
+                 parked: tuple[StaticObject, ...] = ()) -> LogTrace:
+    """Simulate `num_frames` keyframes; `token(kind, i)` names tracks deterministically; `parked` are extra static
+    agents (the parked trucks of roadside.py), drawn elsewhere so that the traffic's own draws stay the same."""
     start_lane, start_s = _choose_start(town, rng)
     duration = WARMUP_S + num_frames * STEPS_PER_FRAME * DT
     route = plan_route(town, start_lane, rng, 600.0)
@@ -83,6 +85,7 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
     ego = Expert(town, rng, start_lane, start_s, route, v_init)
     start_xy = ego.path.pose(start_s)[:2]
     traffic = spawn_traffic(town, rng, token, cfg.density, cfg.pedestrians, start_xy)
+    traffic.statics.extend(parked)
     for veh in traffic.vehicles:
         if veh.category == "vehicle" and not veh.stalled and rng.random() < cfg.brake_prob:
             veh.brake_at = float(rng.uniform(0.0, duration))

@@ -6,6 +6,8 @@ flags), so statistics need no second pass over the written files.
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 from navsim_io.geometry import absolute_to_relative_se2, wrap_angle
@@ -126,7 +128,9 @@ def dataset_statistics(windows: list[dict]) -> dict:
     """Scenes, driving-command shares, speed distribution and event shares (over current frame + 4 s).
 
     turn = the ego is on a left/right-turn lane connector of a junction; lane_change = the ego's lane change is under
-    way; cut_in = another vehicle is changing into the ego's lane 5-25 m ahead of it (simulation.py).
+    way; cut_in = another vehicle is changing into the ego's lane 5-25 m ahead of it (simulation.py); occluded_lead =
+    the ego's lead (within 40 m) is hidden from its roof LiDAR by another part (occlusion.py). `look` holds the
+    share of scenes per camera look (looks.py).
     """
     n = len(windows)
     if n == 0:
@@ -135,7 +139,7 @@ def dataset_statistics(windows: list[dict]) -> dict:
     speeds = np.array([w["current"]["speed"] for w in windows])
     hist = np.histogram(speeds, bins=SPEED_BINS)[0] / n
     events = {"braking_or_stopped_lead": 0, "braking_lead": 0, "stopped_lead": 0, "red_light": 0, "turn": 0,
-              "heading_change_over_30deg": 0, "lane_change": 0, "cut_in": 0}
+              "heading_change_over_30deg": 0, "lane_change": 0, "cut_in": 0, "occluded_lead": 0}
     for w in windows:
         span = [w["current"]] + w["future"]
         braking = _lead_braking(span)
@@ -149,6 +153,7 @@ def dataset_statistics(windows: list[dict]) -> dict:
         events["heading_change_over_30deg"] += bool(np.max(np.abs(headings - headings[0])) > np.radians(30))
         events["lane_change"] += any(f["lane_change"] for f in span)
         events["cut_in"] += any(f["cut_in"] for f in span)
+        events["occluded_lead"] += any(f["occluded_lead"] for f in span)
     return {
         "scenes": n,
         "logs": len({w["log_name"] for w in windows}),
@@ -159,4 +164,5 @@ def dataset_statistics(windows: list[dict]) -> dict:
                       "histogram": {f"{lo:g}-{hi:g}": round(float(h), 4)
                                     for lo, hi, h in zip(SPEED_BINS[:-1], SPEED_BINS[1:], hist)}},
         "share": {k: round(v / n, 4) for k, v in events.items()},
+        "look": {k: round(v / n, 4) for k, v in sorted(Counter(w["current"]["look"] for w in windows).items())},
     }

@@ -22,6 +22,7 @@ import json
 import shutil
 import signal
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,10 @@ from navsim_io.synthetic.camera import CameraRenderer, PreparedParts, camera_rig
 from navsim_io.synthetic.commands import driving_command
 from navsim_io.synthetic.ground import build_ground
 from navsim_io.synthetic.lidar import LidarScanner
+from navsim_io.synthetic.looks import DAY, draw_look
+from navsim_io.synthetic.occlusion import lead_hidden
 from navsim_io.synthetic.presets import Preset
+from navsim_io.synthetic.roadside import build_roadside
 from navsim_io.synthetic.scenery import frame_parts
 from navsim_io.synthetic.simulation import simulate_log
 from navsim_io.synthetic.difficulty import CV_SOLVED_PDMS, constant_velocity_scores
@@ -55,6 +59,7 @@ SPLITS = (("navtrain", "trainval", "train"), ("navval", "trainval", "val"), ("na
 ROLES = {"train": ("trainval", 0, 2, 0), "val": ("trainval", 4, 5, 2), "test": ("test", 1, 3, 1)}
 # role -> (data split, simulation RNG stream, sensor RNG stream, timestamp block of 10^12 µs); train and test keep
 # the streams they always had, so adding navval changed neither split's logs.
+TRUCK_STREAM = 1  # the parked trucks' RNG is (seed, simulation stream, index, TRUCK_STREAM)
 ANNOTATION_RADIUS = 80.0
 TIMESTAMP_BASE = 1_620_000_000_000_000  # µs; log k starts k hours later
 NUM_HISTORY, NUM_FUTURE = 4, 10
@@ -78,20 +83,22 @@ class LogJob:
 
 
 class _World:
-    """Per-process cache of what is shared by all logs of one town: map, ground raster, renderers, scanner."""
+    """Per-process cache of what is shared by all logs of one town: map, ground raster, renderers, scanner and
+    (occluders on) the roadside buildings, walls and truck bays."""
 
     cache: dict = {}
 
     @classmethod
     def get(cls, location: str, seed: int, preset: Preset):
-        key = (location, seed, preset.front_hw, preset.other_hw, preset.lidar)
+        key = (location, seed, preset.front_hw, preset.other_hw, preset.lidar, preset.scenery.occluders)
         if key not in cls.cache:
             town = build_town(location, seed)
             ground = build_ground(town)
             rig = camera_rig(preset.front_hw, preset.other_hw)
             renderers = {ch: CameraRenderer(calib, hw, ground) for ch, (calib, hw) in rig.items()}
             calibs = {ch: c for ch, (c, _) in rig.items()}
-            cls.cache[key] = (town, calibs, renderers, LidarScanner(preset.lidar, ground))
+            roadside = build_roadside(town, seed) if preset.scenery.occluders else None
+            cls.cache[key] = (town, calibs, renderers, LidarScanner(preset.lidar, ground), roadside)
         return cls.cache[key]
 
 
@@ -118,12 +125,17 @@ def _annotations(agents: list[dict], ego_pose: np.ndarray):
 def generate_log(job: LogJob) -> dict:
     """Simulate, render and write one log; return what the split filter and statistics need."""
     preset = job.preset
-    town, calibs, renderers, scanner = _World.get(job.location, job.seed, preset)
+    town, calibs, renderers, scanner, roadside = _World.get(job.location, job.seed, preset)
     _, stream, sensor_stream, block = ROLES[job.role]
     rng = np.random.default_rng([job.seed, stream, job.index])
     sensor_rng = np.random.default_rng([job.seed, sensor_stream, job.index])
-    trace = simulate_log(town, rng, preset.frames_per_log, lambda kind, i: token16(job.seed, job.log_name, kind, i),
-                         preset.traffic)
+    track_token = partial(token16, job.seed, job.log_name)  # (kind, i) -> token
+    # looks and trucks draw only when on, the look first in the sensor stream, the trucks from their own stream:
+    # the traffic's draws (and so the logs, apart from the trucks) are the same with them on or off
+    look = draw_look(sensor_rng) if preset.scenery.looks else DAY
+    parked = () if roadside is None else tuple(roadside.park_trucks(
+        np.random.default_rng([job.seed, stream, job.index, TRUCK_STREAM]), track_token))
+    trace = simulate_log(town, rng, preset.frames_per_log, track_token, preset.traffic, parked)
     out = Path(job.out)
     blobs = sensor_blobs_dir(out, job.split) / job.log_name
     route = [str(g) for g in trace.route]
@@ -143,19 +155,22 @@ def generate_log(job: LogJob) -> dict:
             traffic_lights=[(fid, s == "red") for fid, s in state.lights], frame_idx=i, scene_token=scene_token,
             scene_name=f"log-{job.index:04d}-{scene_token}", log_token=token16(job.seed, job.log_name, "log"),
             vehicle_name="synthetic-pacifica", yaw_rate=state.yaw_rate))
-        parts = PreparedParts(frame_parts(boxes, names, tracks, town, state.t, state.ego_pose))
+        scenery = roadside.parts_near(state.ego_pose) if roadside is not None else []
+        parts = PreparedParts(frame_parts(boxes, names, tracks, town, state.t, state.ego_pose) + scenery, look)
         for channel in CAMERA_CHANNELS:
-            write_jpeg(blobs / channel / f"{token}.jpg", renderers[channel].render(state.ego_pose, parts),
+            write_jpeg(blobs / channel / f"{token}.jpg", renderers[channel].render(state.ego_pose, parts, look),
                        quality=preset.jpeg_quality)
-        solids = frame_parts(boxes, names, tracks, town, state.t, state.ego_pose, detailed=False)
+        solids = frame_parts(boxes, names, tracks, town, state.t, state.ego_pose, detailed=False) + scenery
         write_pcd(blobs / LIDAR_CHANNEL / f"{token}.pcd", scanner.scan(state.ego_pose, solids, sensor_rng))
+        lead = state.flags["lead_track"]
         summary_frames.append({"token": token, "pose": [float(v) for v in state.ego_pose],
                                "velocity": [float(v) for v in state.ego_velocity], "command": int(command),
-                               **state.flags})
+                               **state.flags, "look": look.name,
+                               "occluded_lead": lead in tracks and lead_hidden(solids, tracks.index(lead))})
     link_frames(frames)
     write_log(logs_dir(out, job.split) / f"{job.log_name}.pkl", frames)
     return {"log_name": job.log_name, "split": job.split, "role": job.role, "location": job.location,
-            "frames": summary_frames}
+            "look": {"name": look.name, "exposure": round(look.exposure, 4)}, "frames": summary_frames}
 
 
 def log_jobs(out: Path, preset: Preset, seed: int) -> list[LogJob]:
@@ -229,6 +244,7 @@ def generate_dataset(out, preset: Preset, seed: int = 0, workers: int = 1, progr
             "logs": {split: sum(s["split"] == split for s in summaries) for split in ("trainval", "test")},
             "logs_per_split": {name: sum(s["role"] == role for s in summaries) for name, _, role in SPLITS},
             "frames": sum(len(s["frames"]) for s in summaries), "statistics": stats,
+            "looks": {s["log_name"]: s["look"] for s in summaries},
             "navtest_filter": f"drop near-static scenes (human moves < 1 m in 4 s) and scenes the constant-velocity "
                               f"agent already solves (its PDMS v1.1 by navsim_io.pdm >= {CV_SOLVED_PDMS}), then "
                               f"match navtrain's driving-command mix (no command more than "
