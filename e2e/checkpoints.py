@@ -159,10 +159,13 @@ def load_weights(model: nn.Module, path: str | Path, strict: bool = True, key: s
     return missing, unexpected
 
 
-def load_model_state(model: nn.Module, state: Mapping[str, Any], path: str | Path) -> None:
-    """Strictly load a checkpoint's model weights; a mismatch names the file and the commit that wrote it."""
+def load_model_state(model: nn.Module, state: Mapping[str, Any], path: str | Path, key: str = "model") -> None:
+    """Strictly load a checkpoint's model weights (``key``: ``model``, the deployed weights, or ``train_model``, the
+    trained ones where they differ by a weight average); a mismatch names the file and the commit that wrote it."""
+    if key not in state:
+        raise CheckpointError(f"{path}: has no {key!r} weights (keys: {sorted(state)})")
     try:
-        model.load_state_dict(state["model"])
+        model.load_state_dict(state[key])
     except RuntimeError as exc:
         commit = (state.get("metadata") or {}).get("git_commit")
         raise CheckpointError(f"{path}: its weights do not fit {type(model).__name__} as built now (the code or "

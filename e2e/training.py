@@ -43,6 +43,7 @@ from e2e.checkpoints import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_checkpo
                              save_checkpoint)
 from e2e.curves import write_curves
 from e2e.experiment import Experiment, run_metadata, write_text_atomic
+from e2e.weight_average import WeightAverage
 from e2e.runtime import (DistInfo, ShardSampler, amp_dtype, derived_seed, init_runtime, seed_everything, to_device,
                          worker_init)
 from navsim_io.config import ConfigError, merge
@@ -73,6 +74,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
     "monitor": "val_loss",  # logged epoch value that picks best.pt, e.g. val/final_reg or an epoch_metrics value
     "monitor_mode": "min",  # min | max: whether a lower (losses) or higher (scores such as val_pdms) monitor is better
     "threads": 0,  # torch.set_num_threads; 0 = leave torch's default
+    # 0 = off; else validation, best.pt and the checkpoints' `model` use the exponential moving average of the
+    # weights with this decay per optimizer step (e2e.weight_average); `train_model` keeps the trained weights
+    "ema_decay": 0.0,
     "ddp_find_unused_parameters": False,
 }
 
@@ -330,6 +334,7 @@ def fit(
     better = operator.gt if cfg["monitor_mode"] == "max" else operator.lt
     worst = -math.inf if cfg["monitor_mode"] == "max" else math.inf
     start_epoch, step, best_val, resumed = 0, 0, worst, None
+    average: WeightAverage | None = None
     last_path = experiment.last_checkpoint
     if cfg["resume"] is True and not last_path.is_file():
         raise FileNotFoundError(f"train.resume=true but there is no checkpoint at {last_path}")
@@ -341,7 +346,9 @@ def fit(
         if changed:
             raise ConfigError(f"{last_path}: cannot resume, the config differs from the checkpoint's in {changed} "
                               f"(use another experiment name, or train.resume=false with a fresh directory)")
-        load_model_state(agent, state, last_path)
+        load_model_state(agent, state, last_path, key="train_model" if cfg["ema_decay"] else "model")
+        if cfg["ema_decay"]:
+            average = WeightAverage(agent, cfg["ema_decay"], updates=state["ema_updates"], state=state["model"])
         optimizer.load_state_dict(state["optimizer"])
         if scheduler is not None and state.get("scheduler") is not None:
             scheduler.load_state_dict(state["scheduler"])
@@ -357,6 +364,9 @@ def fit(
         missing, unexpected = load_weights(agent, cfg["init_checkpoint"], strict=cfg["init_checkpoint_strict"])
         _print(info, f"[train] loaded {cfg['init_checkpoint']} ({len(missing)} missing, {len(unexpected)} "
                      f"unexpected keys{': ' + str((missing + unexpected)[:6]) if missing or unexpected else ''})")
+
+    if cfg["ema_decay"] and average is None:
+        average = WeightAverage(agent, cfg["ema_decay"])
 
     model: nn.Module = agent
     ddp: nn.parallel.DistributedDataParallel | None = None
@@ -420,6 +430,8 @@ def fit(
                 scaler.update()
                 optimizer.zero_grad(set_to_none=True)
                 step += 1
+                if average is not None:
+                    average.update(agent)
                 if scheduler is not None and interval == "step":
                     scheduler.step()
                 if step % cfg["log_every"] == 0:
@@ -443,12 +455,13 @@ def fit(
                                       "train_loss": totals["loss"] / max(1.0, totals["count"])}
             record.update({f"train/{k}": v / max(1.0, totals["count"]) for k, v in totals.items()
                            if k not in ("loss", "count")})
-            if val_loader is not None:
-                val = evaluate_loss(agent, model, val_loader, device, autocast, cfg["limit_val_batches"], info)
-                record["val_loss"] = val.pop("loss")
-                record.update({f"val/{k}": v for k, v in val.items()})
-            if epoch_metrics is not None:
-                record.update(_epoch_metrics(epoch_metrics, agent, epoch, record, info))
+            with average.applied(agent) if average is not None else contextlib.nullcontext():
+                if val_loader is not None:
+                    val = evaluate_loss(agent, model, val_loader, device, autocast, cfg["limit_val_batches"], info)
+                    record["val_loss"] = val.pop("loss")
+                    record.update({f"val/{k}": v for k, v in val.items()})
+                if epoch_metrics is not None:
+                    record.update(_epoch_metrics(epoch_metrics, agent, epoch, record, info))
             record["lr"] = optimizer.param_groups[0]["lr"]
             record["epoch_seconds"] = time.perf_counter() - t_epoch
             logs.epoch(record)
@@ -468,7 +481,7 @@ def fit(
                     "format_version": CHECKPOINT_VERSION,
                     "agent": agent.name() if hasattr(agent, "name") else type(agent).__name__,
                     "agent_config": dict(agent_config) if agent_config is not None else None,
-                    "model": agent.state_dict(),
+                    "model": average.state if average is not None else agent.state_dict(),
                     "optimizer": optimizer.state_dict(),
                     "scheduler": scheduler.state_dict() if scheduler is not None else None,
                     "scaler": scaler.state_dict(),
@@ -480,6 +493,8 @@ def fit(
                     "rng": {"seed": cfg["seed"], "scheme": "per-epoch reseed from (seed, epoch, rank)"},
                     "metadata": metadata,
                 }
+                if average is not None:
+                    state.update(train_model=agent.state_dict(), ema_updates=average.updates)
                 save_checkpoint(last_path, state)
                 if improved:
                     save_checkpoint(experiment.best_checkpoint, state)
