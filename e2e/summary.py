@@ -4,6 +4,10 @@
 random inputs shaped like its feature builders' output, and times it. For the DeMo-E2E++ agent it also reports the
 planner's share of the parameters and the latency of the planner alone next to that of the TransFuser encoder it
 sits on (docs/model.md, "Model summary"). `tools/model_summary.py` prints `format_summary(summarize(...))`.
+
+The random batches (`dummy_features`, `dummy_batch`), the training step (`training_step`) and the timing
+(`median_seconds`) are also what the benchmarks (tools/bench_planner.py, tools/bench_gpu.py) measure with, so that
+every tool times the same thing.
 """
 
 from __future__ import annotations
@@ -17,7 +21,9 @@ import torch
 from torch import nn
 
 from e2e.agents import build_agent, resolved_agent_config
+from e2e.agents.demo.planner import pdm_columns
 from e2e.agents.transfuser.features import lidar_resolution
+from e2e.runtime import to_device
 from navsim_io.config import apply_overrides, read_yaml
 
 
@@ -46,6 +52,81 @@ def dummy_features(agent: nn.Module, batch: int = 1) -> dict[str, torch.Tensor]:
     if not config["latent"]:
         features["lidar_feature"] = torch.rand(batch, 2 if config["use_ground_plane"] else 1, nx, ny)
     return features
+
+
+def dummy_targets(config: dict, batch: int) -> dict[str, torch.Tensor]:
+    """Random targets with the shapes TransFuser's target builder produces for feature settings `config`: a
+    forward-moving trajectory, five labelled agents, a BEV class map."""
+    boxes = config["num_bounding_boxes"]
+    labels = torch.zeros(batch, boxes, dtype=torch.bool)
+    labels[:, :min(5, boxes)] = True
+    return {"trajectory": torch.cumsum(torch.rand(batch, config["num_poses"], 3), dim=1),
+            "agent_states": torch.rand(batch, boxes, 5) * 10,
+            "agent_labels": labels,
+            "bev_semantic_map": torch.randint(0, config["num_bev_classes"],
+                                              (batch, config["bev_pixel_height"], config["bev_pixel_width"]))}
+
+
+class RandomModeScorer:
+    """Stands in for e2e.pdm_targets.ModeScorer (numpy on the CPU, needing a metric cache): random sub-scores of
+    every mode, so that a benchmark times the model alone."""
+
+    def __init__(self, metric: str):
+        self.columns = len(pdm_columns(metric))
+
+    def __call__(self, scene_index: torch.Tensor, trajectories: torch.Tensor) -> torch.Tensor:
+        return torch.rand(*trajectories.shape[:3], self.columns, device=trajectories.device)
+
+
+def dummy_batch(agent: nn.Module, batch: int, device: torch.device | str = "cpu") -> tuple[dict, dict]:
+    """A random training batch on `device` that the agent's loss accepts: `dummy_features`, `dummy_targets`, and
+    the PDM targets its `training_request` has the training job prepare (the anchors' sub-scores, or the scene
+    index a mode scorer reads, with a `RandomModeScorer` installed in the agent). Anchors stay as built (zeros)."""
+    features, targets = dummy_features(agent, batch), dummy_targets(feature_config(agent), batch)
+    request = agent.training_request() or {}
+    if request.get("pdm_targets") == "anchors":
+        targets["anchor_scores"] = torch.rand(batch, request["num_anchors"], len(pdm_columns(request["pdm_metric"])))
+    elif request.get("pdm_targets") == "modes":
+        targets["scene_index"] = torch.arange(batch)
+        agent.set_mode_scorer(RandomModeScorer(request["pdm_metric"]))
+    return to_device(features, device), to_device(targets, device)
+
+
+def training_step(agent: nn.Module, optimizer: torch.optim.Optimizer, features: dict, targets: dict,
+                  dtype: torch.dtype | None = None, scaler: torch.amp.GradScaler | None = None) -> torch.Tensor:
+    """One optimizer step as `e2e.training.fit` takes it: forward and loss under autocast to `dtype` (None = full
+    precision), backward through `scaler` (fp16) when given. The gradients stay set for inspection."""
+    device_type = next(agent.parameters()).device.type
+    optimizer.zero_grad(set_to_none=True)
+    with torch.autocast(device_type=device_type, dtype=dtype or torch.float32, enabled=dtype is not None):
+        loss = agent.compute_loss(features, targets, agent(features))
+    if scaler is None:
+        loss.backward()
+        optimizer.step()
+    else:
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+    return loss.detach()
+
+
+def sync(device: torch.device | str | None) -> None:
+    """Wait for the kernels queued on a CUDA device (a no-op elsewhere), so that wall time covers them."""
+    if device is not None and torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def median_seconds(fn, repeats: int, warmup: int = 1, device: torch.device | str | None = None) -> float:
+    """Median wall time of `fn()` over `repeats` calls after `warmup` untimed ones, synchronising `device`."""
+    times = []
+    for i in range(int(warmup) + max(1, int(repeats))):
+        sync(device)
+        start = time.perf_counter()
+        fn()
+        sync(device)
+        if i >= warmup:
+            times.append(time.perf_counter() - start)
+    return statistics.median(times)
 
 
 def shape_text(value) -> str:
@@ -108,14 +189,8 @@ def fusion_table(rows: list[tuple[str, str]]) -> list[str]:
 
 def median_ms(fn, runs: int) -> float:
     """Median wall time of `fn()` in milliseconds over `runs` calls after one warm-up call, under no_grad."""
-    times = []
     with torch.no_grad():
-        fn()
-        for _ in range(max(1, int(runs))):
-            start = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - start)
-    return 1000.0 * statistics.median(times)
+        return 1000.0 * median_seconds(fn, runs)
 
 
 @dataclass

@@ -28,6 +28,8 @@ import torch
 from demo_cli import run_command
 from e2e.agents.demo import DeMoE2EAgent
 from e2e.layers.mamba import selective_scan
+from e2e.runtime import to_device
+from e2e.summary import dummy_batch, dummy_features, median_seconds, sync, training_step
 from navsim_io.config import parse_tool_args, read_yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,11 +50,6 @@ DEFAULTS = {
 }
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
 def _median_ms(times: list[float]) -> float:
     return 1e3 * statistics.median(times)
 
@@ -64,26 +61,6 @@ def build_agent(path: str) -> tuple[DeMoE2EAgent, dict]:
     return DeMoE2EAgent(config), train
 
 
-def random_batch(agent: DeMoE2EAgent, batch: int, device: torch.device, seed: int) -> tuple[dict, dict]:
-    """Features and targets with the shapes of the agent's builders."""
-    enc = agent.config["encoder"]
-    g = torch.Generator().manual_seed(seed)
-    raster = int(round((enc["lidar_max_x"] - enc["lidar_min_x"]) * enc["pixels_per_meter"]))
-    features = {"camera_feature": torch.rand(batch, 3, enc["camera_height"], enc["camera_width"], generator=g),
-                "lidar_feature": torch.rand(batch, 1, raster, raster, generator=g),
-                "status_feature": torch.rand(batch, 8, generator=g)}
-    labels = torch.zeros(batch, enc["num_bounding_boxes"], dtype=torch.bool)
-    labels[:, :5] = True
-    targets = {"trajectory": torch.cumsum(torch.rand(batch, enc["num_poses"], 3, generator=g), dim=1),
-               "agent_states": torch.rand(batch, enc["num_bounding_boxes"], 5, generator=g) * 10,
-               "agent_labels": labels,
-               "bev_semantic_map": torch.randint(0, enc["num_bev_classes"],
-                                                 (batch, enc["bev_pixel_height"], enc["bev_pixel_width"]),
-                                                 generator=g)}
-    move = lambda d: {k: v.to(device) for k, v in d.items()}  # noqa: E731
-    return move(features), move(targets)
-
-
 def params(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
@@ -91,7 +68,7 @@ def params(module: torch.nn.Module) -> int:
 def latency(agent: DeMoE2EAgent, cfg: dict, device: torch.device) -> dict[str, float]:
     """Interleaved medians (ms) of TransFuser, its trajectory head, the DeMo planner and the DeMo agent."""
     agent.to(device).eval()
-    features, _ = random_batch(agent, cfg["batch"], device, cfg["seed"])
+    features = to_device(dummy_features(agent, cfg["batch"]), device)
     encoder, planner = agent._transfuser_model, agent._planner
     with torch.no_grad():
         encoded = encoder(features)
@@ -104,10 +81,10 @@ def latency(agent: DeMoE2EAgent, cfg: dict, device: torch.device) -> dict[str, f
         times: dict[str, list[float]] = {k: [] for k in runs}
         for i in range(cfg["warmup"] + cfg["repeats"]):
             for name, run in runs.items():
-                _sync(device)
+                sync(device)
                 start = time.perf_counter()
                 run()
-                _sync(device)
+                sync(device)
                 if i >= cfg["warmup"]:
                     times[name].append(time.perf_counter() - start)
     return {k: _median_ms(v) for k, v in times.items()}
@@ -128,14 +105,14 @@ def scan_timings(agent: DeMoE2EAgent, cfg: dict, device: torch.device) -> tuple[
     for method in methods:
         fwd, both = [], []
         for i in range(1 + cfg["scan_repeats"]):
-            _sync(device)
+            sync(device)
             start = time.perf_counter()
             with torch.no_grad():
                 selective_scan(*inputs, method=method)
-            _sync(device)
+            sync(device)
             mid = time.perf_counter()
             selective_scan(*inputs, method=method).sum().backward()
-            _sync(device)
+            sync(device)
             if i:
                 fwd.append(mid - start)
                 both.append(time.perf_counter() - mid)
@@ -143,22 +120,11 @@ def scan_timings(agent: DeMoE2EAgent, cfg: dict, device: torch.device) -> tuple[
     return (seqs, length, dim, state), out
 
 
-def train_step_seconds(agent: DeMoE2EAgent, batch: int, steps: int, device: torch.device, seed: int) -> float:
+def train_step_seconds(agent: DeMoE2EAgent, batch: int, steps: int, device: torch.device) -> float:
     agent.to(device).train()
-    features, targets = random_batch(agent, batch, device, seed)
+    features, targets = dummy_batch(agent, batch, device)
     optimizer = agent.get_optimizers()
-    times = []
-    for i in range(steps + 1):
-        _sync(device)
-        start = time.perf_counter()
-        loss = agent.compute_loss(features, targets, agent(features))
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        _sync(device)
-        if i:
-            times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return median_seconds(lambda: training_step(agent, optimizer, features, targets), steps, device=device)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,10 +162,11 @@ def run(argv: list[str] | None) -> int:
     if cfg["train_step"]:
         agent, train = agents["cpu"]
         batch, epochs = int(train.get("batch_size", 16)), int(train.get("epochs", 1))
-        seconds = train_step_seconds(agent, batch, cfg["train_steps"], device, cfg["seed"])
+        seconds = train_step_seconds(agent, batch, cfg["train_steps"], device)
         steps = cfg["train_scenes"] // batch * epochs
         print(f"\n[cpu training step] batch {batch}: {seconds:.3f} s/step -> {cfg['train_scenes']} scenes x "
-              f"{epochs} epochs = {steps} steps = {steps * seconds / 60:.1f} min (model only, no data loading)")
+              f"{epochs} epochs = {steps} steps = {steps * seconds / 60:.1f} min (model only: no data loading, "
+              f"random PDM targets)")
     return 0
 
 
