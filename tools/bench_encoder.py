@@ -14,7 +14,6 @@ front cameras at width x height, `points` LiDAR points):
 
 from __future__ import annotations
 
-import statistics
 import sys
 import tempfile
 import time
@@ -25,34 +24,21 @@ import torch
 from demo_cli import run_command
 from e2e.agents import build_agent
 from e2e.data import CacheOnlyDataset, build_feature_cache, collate
-from e2e.summary import dummy_features
+from e2e.summary import (
+    dummy_features,
+    dummy_targets,
+    feature_config,
+    median_seconds,
+    training_step,
+)
 from navsim_io.config import load_config, parse_tool_args
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
-from test_features import scene_loader, write_e2e_dataset  # noqa: E402  (the tests' dataset, so both measure the same)
+from test_features import scene_loader, write_e2e_dataset
 
 DEFAULTS = {"threads": 1, "runs": 3, "paper_batch": 2, "cpu_batch": 8, "steps": 3, "width": 480, "height": 270,
             "points": 30000, "frames": 40, "workers": 2, "out": None}
-
-
-def _median_time(fn, runs: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
-def _targets(agent, batch: int) -> dict[str, torch.Tensor]:
-    c = agent.config
-    return {"trajectory": torch.randn(batch, c["num_poses"], 3) * 5,
-            "agent_states": torch.randn(batch, c["num_bounding_boxes"], 5) * 5,
-            "agent_labels": torch.rand(batch, c["num_bounding_boxes"]) > 0.7,
-            "bev_semantic_map": torch.randint(0, c["num_bev_classes"], (batch, c["bev_pixel_height"],
-                                                                         c["bev_pixel_width"]))}
 
 
 def bench_model(name: str, config: dict, batch: int, runs: int, steps: int) -> dict[str, float]:
@@ -61,18 +47,11 @@ def bench_model(name: str, config: dict, batch: int, runs: int, steps: int) -> d
     agent.eval()
     single = dummy_features(agent, 1)
     with torch.no_grad():
-        latency = _median_time(lambda: agent(single), runs)
+        latency = median_seconds(lambda: agent(single), runs)
     agent.train()
     optimizer = agent.get_optimizers()
-    features, targets = dummy_features(agent, batch), _targets(agent, batch)
-
-    def step():
-        loss = agent.compute_loss(features, targets, agent(features))
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-
-    step_time = _median_time(step, steps)
+    features, targets = dummy_features(agent, batch), dummy_targets(feature_config(agent), batch)
+    step_time = median_seconds(lambda: training_step(agent, optimizer, features, targets), steps)
     print(f"{name:<8s} params {sum(p.numel() for p in agent.parameters()):>11,d}  camera "
           f"{config['camera_width']}x{config['camera_height']}  latency(b=1) {1000 * latency:8.1f} ms  "
           f"train step(b={batch}) {step_time:7.2f} s  ({batch / step_time:6.2f} samples/s)")
