@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from e2e.agents import build_agent
-from e2e.agents.demo.planner import perception_along
+from e2e.agents.demo.planner import lidar_occupancy_along, perception_along, resolve_planner_config
 from e2e.agents.transfuser.model import semantic_head_input, transfuser_config
 from test_demo_agent import CONFIG, ENCODER, _batch
 
@@ -101,3 +101,35 @@ def test_perception_along_the_waypoints_reads_the_semantic_map_and_the_nearest_d
     assert out[0, 0, :, :7].sum(-1)[1:].tolist() == pytest.approx([0.0, 0.0])
     # distance to the nearest agent + 20 m x (1 - p), clipped at 20 m, / 20
     assert (out[0, 0, :, 7] * 20).tolist() == pytest.approx([5.0, 15.0, 20.0])
+
+
+def test_lidar_occupancy_along_the_waypoints_reads_the_raster_where_they_are():
+    lidar = torch.zeros(1, 1, 64, 64)  # +-32 m at 1 m per pixel: row 42 = x in [10, 11), column 27 = y in [-5, -4)
+    lidar[0, 0, 42, 27] = 0.6
+    xy = torch.tensor([[[[10.5, -4.5], [12.5, -4.5], [13.5, -4.5], [10.5, 4.5], [40.0, 0.0]]]])
+    out = lidar_occupancy_along(xy, lidar, 32.0)
+    assert out.shape == (1, 1, 5, 1)
+    # the pixel itself, 2 pixels away (inside the 1.5 m -> 2 px window), 3 away, the mirror side, off the raster
+    assert out[0, 0, :, 0].tolist() == pytest.approx([0.6, 0.6, 0.0, 0.0, 0.0])
+    ground_plane = torch.cat([torch.ones(1, 1, 64, 64), lidar], dim=1)  # [below, above]: the last channel counts
+    assert lidar_occupancy_along(xy, ground_plane, 32.0)[0, 0, :, 0].tolist() == pytest.approx(out[0, 0, :, 0].tolist())
+
+
+def test_lidar_perception_widens_the_score_heads_input_and_trains():
+    agent, out, _ = _train_one_step({"perception_features": True, "perception_lidar": True})
+    assert agent._planner.hybrid[0].perception_embedding[0].in_features == 9
+    features, _ = _batch()
+    with torch.no_grad():
+        encoded = agent._transfuser_model(features)
+        seen = agent._planner(encoded, features["status_feature"], features["lidar_feature"])["selection_scores"]
+        empty = agent._planner(encoded, features["status_feature"],
+                               torch.zeros_like(features["lidar_feature"]))["selection_scores"]
+    assert not torch.allclose(seen, empty)  # the same encoding, only the raster the heads read differs
+    with pytest.raises(KeyError, match="perception_lidar"):
+        agent._planner(encoded, features["status_feature"])
+    with pytest.raises(ValueError, match="perception_features"):
+        resolve_planner_config({"perception_lidar": True})
+    with pytest.raises(ValueError, match="square"):
+        build_agent("demo_e2e", {**CONFIG, "planner": {**CONFIG["planner"], "perception_features": True,
+                                                        "perception_lidar": True},
+                                 "encoder": {**ENCODER, "lidar_min_x": 0.0}})

@@ -68,6 +68,10 @@ class DeMoE2EAgent(AbstractAgent):
         if planner_cfg["bev_range"] != radius:
             raise ValueError(f"demo_e2e config: planner.bev_range = {planner_cfg['bev_range']} must equal the "
                              f"encoder's LiDAR range {radius}")
+        if planner_cfg["perception_lidar"] and any(abs(encoder_cfg[k]) != radius for k in
+                                                   ("lidar_min_x", "lidar_max_x", "lidar_min_y", "lidar_max_y")):
+            raise ValueError("demo_e2e config: planner.perception_lidar reads the LiDAR raster as a square of "
+                             f"+-{radius} m; the encoder's lidar_min/max_x/y must all be +-{radius}")
         self._config = {"agent": "demo_e2e", "checkpoint_path": self._checkpoint_path, "encoder": encoder_cfg,
                         "planner": planner_cfg, "loss": loss_cfg,
                         **{k: config[k] for k in OPTIMIZER_DEFAULTS}}
@@ -104,7 +108,7 @@ class DeMoE2EAgent(AbstractAgent):
     def forward(self, features: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         encoded = self._transfuser_model(features)
         out = {k: encoded[k] for k in ("agent_states", "agent_labels", "bev_semantic_map")}
-        out.update(self._planner(encoded, features["status_feature"]))
+        out.update(self._planner(encoded, features["status_feature"], features.get("lidar_feature")))
         return out
 
     def compute_loss_terms(self, features, targets, predictions) -> dict[str, torch.Tensor]:

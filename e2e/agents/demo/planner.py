@@ -71,6 +71,10 @@ PLANNER_DEFAULTS: dict = {
     # waypoint to the nearest detected agent (both detached): what drivable-area and collision scores hinge on,
     # handed to the heads explicitly instead of being rediscovered in the pooled features.
     "perception_features": False,
+    # With perception_features: also the current LiDAR sweep's above-ground occupancy near every waypoint (the
+    # encoder's input raster, not a prediction): a short CPU training does not teach the agent head to detect
+    # (recall ~3 % within 2 m after 10 epochs), so the collision heads get the obstacles from the sensor itself.
+    "perception_lidar": False,
     # Ablation switches of the paper's components (docs/model.md, 'Ablations').
     "state_queries": True,  # False: no state-consistency branch; hybrid queries = mode queries + time embedding
     "mode_queries": True,  # False: no mode-localization branch; hybrid queries = state queries + mode embeddings
@@ -100,6 +104,8 @@ def resolve_planner_config(config: dict | None) -> dict:
     if resolved["pdm_scoring"] != "off" and resolved["pdm_targets"] == "anchors" and not resolved["mode_anchors"]:
         raise ValueError("planner config 'pdm_targets: anchors' needs 'mode_anchors': true (the heads learn the "
                          "scores of the anchors)")
+    if resolved["perception_lidar"] and not resolved["perception_features"]:
+        raise ValueError("planner config 'perception_lidar: true' needs 'perception_features: true'")
     if not (resolved["state_queries"] or resolved["mode_queries"]):
         raise ValueError("planner config: 'state_queries' and 'mode_queries' cannot both be false")
     return resolved
@@ -112,6 +118,7 @@ def pdm_columns(metric: str) -> tuple[str, ...]:
 
 PERCEPTION_CHANNELS = 7 + 1  # BEV semantic class probabilities + distance to the nearest detected agent
 AGENT_DISTANCE_SCALE = 20.0  # metres; distances are clipped there
+OBSTACLE_RADIUS = 1.5  # metres: LiDAR occupancy counts within this square half-width of a waypoint (~ a half car)
 
 
 def perception_along(xy: torch.Tensor, perception: dict) -> torch.Tensor:
@@ -129,7 +136,23 @@ def perception_along(xy: torch.Tensor, perception: dict) -> torch.Tensor:
     gap = torch.cdist(xy.flatten(1, 2), perception["agents"][..., :2].to(xy.dtype))  # (B, K*T, N)
     gap = gap + AGENT_DISTANCE_SCALE * (1.0 - perception["agent_probs"].to(xy.dtype))[:, None]
     nearest = gap.min(dim=-1).values.clamp(max=AGENT_DISTANCE_SCALE) / AGENT_DISTANCE_SCALE
-    return torch.cat([sampled, nearest.view(*xy.shape[:-1], 1)], dim=-1)
+    channels = [sampled, nearest.view(*xy.shape[:-1], 1)]
+    if "lidar" in perception:
+        channels.append(lidar_occupancy_along(xy, perception["lidar"], perception["lidar_range"]))
+    return torch.cat(channels, dim=-1)
+
+
+def lidar_occupancy_along(xy: torch.Tensor, lidar: torch.Tensor, lidar_range: float) -> torch.Tensor:
+    """(B, K, T, 1) the largest above-ground LiDAR occupancy within OBSTACLE_RADIUS of each waypoint xy (B, K, T,
+    2), bilinear between pixels, zero off the raster. ``lidar`` (B, C, nx, ny) is TransFuser's LiDAR feature: rows
+    along x, columns along y, both over [-lidar_range, lidar_range], the last channel above ground."""
+    above = lidar[:, -1:].to(xy.dtype)
+    radius = round(OBSTACLE_RADIUS * above.shape[-2] / (2.0 * lidar_range))
+    if radius > 0:
+        above = F.max_pool2d(above, 2 * radius + 1, stride=1, padding=radius)
+    grid = torch.stack([xy[..., 1], xy[..., 0]], dim=-1).flatten(1, 2)[:, :, None] / lidar_range
+    sampled = F.grid_sample(above, grid, align_corners=False)  # (B, 1, K*T, 1)
+    return sampled.view(*xy.shape[:-1], 1)
 
 
 def temporal_mixer(cfg: dict, n_layers: int) -> nn.Module:
@@ -181,7 +204,7 @@ class HybridCouplingLayer(nn.Module):
         if cfg["pdm_scoring"] != "off":
             self.pdm_head = _mlp(c, c, len(pdm_columns(cfg["pdm_scoring"])))
         if cfg["perception_features"]:
-            self.perception_embedding = _mlp(PERCEPTION_CHANNELS, c, c)
+            self.perception_embedding = _mlp(PERCEPTION_CHANNELS + int(cfg["perception_lidar"]), c, c)
 
     def _residual(self, x: torch.Tensor, fn, norm: nn.LayerNorm) -> torch.Tensor:
         if self.norm_first:
@@ -325,7 +348,9 @@ class DeMoPlanner(nn.Module):
             prior[..., :2] = status_feature[:, None, STATUS_VELOCITY] * self.times.to(prior.dtype)
         return prior
 
-    def forward(self, encoder_out: dict, status_feature: torch.Tensor) -> dict:
+    def forward(self, encoder_out: dict, status_feature: torch.Tensor,
+                lidar_feature: torch.Tensor | None = None) -> dict:
+        """``lidar_feature``: TransFuser's LiDAR raster, read with ``perception_lidar`` only."""
         self._check_inputs(encoder_out, status_feature)
         f_bev = encoder_out["bev_tokens"]
         f_agent = encoder_out["agent_queries"]
@@ -376,6 +401,11 @@ class DeMoPlanner(nn.Module):
                           "pixel_size": self.bev_pixel_size,
                           "agents": encoder_out["agent_states"].detach(),
                           "agent_probs": encoder_out["agent_labels"].detach().sigmoid()}
+            if self.config["perception_lidar"]:
+                if lidar_feature is None:
+                    raise KeyError("DeMoPlanner: 'perception_lidar' needs the LiDAR feature (a LiDAR encoder, not "
+                                   "the latent TransFuser)")
+                perception.update(lidar=lidar_feature, lidar_range=self.config["bev_range"])
         layer_trajectories, layer_scores, layer_pdm = [], [], []
         for layer in self.hybrid:
             q_h, trajectories, scores, pdm_logits = layer(q_h, interaction, dense_bev, ref_xy, perception)
