@@ -1,19 +1,21 @@
 """Traffic lane changes and cut-ins of the synthetic world: the move is smooth and ends centred in the target lane,
-the MOBIL-like check takes free gaps only, a cutter enters the ego's lane ahead of it, and the simulated log shows
-the cut-in in consecutive frames' boxes with the ego following the cutter."""
+the MOBIL-like check takes free gaps only, a cutter enters the ego's lane ahead of it, the simulated log shows
+the cut-in in consecutive frames' boxes with the ego following the cutter, and the expert anticipates a car moving
+into its lane (it slows from the move's start, and nothing changes where nobody moves sideways)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from navsim_io.synthetic import expert as expert_mod
 from navsim_io.synthetic import lane_change as lc
 from navsim_io.synthetic import polyline as pl
 from navsim_io.synthetic.idm import idm_acceleration
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.simulation import DT, TrafficConfig, simulate_log
 from navsim_io.synthetic.town import build_town
-from navsim_io.synthetic.traffic import Vehicle, agent_state
+from navsim_io.synthetic.traffic import Traffic, Vehicle, agent_state, lead_on_path
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +112,67 @@ def test_simulated_cut_in_shows_in_consecutive_boxes_and_the_ego_follows_the_cut
     assert cutter is not None
     along, lateral = zip(*(ego_frame(trace.frames[i], cutter) for i in flagged + [flagged[-1] + 1]))
     assert min(along) > 5.0 and lateral[0] - lateral[-1] > 0.5 and lateral[-1] < 1.5
+
+
+def _drive_past(town, two_lanes, cuts_in, anticipate=True):
+    """The expert at 9 m/s in the right lane and a car at 9 m/s in the left lane, its rear 9 m ahead of the ego's
+    front, that changes into the ego's lane at t = 0 (`cuts_in`) or stays. Per 0.25 s step for 4 s: the expert's
+    speed and the car's lateral offset from the ego lane's centre."""
+    lane, right = two_lanes
+    route = expert_mod.plan_route(town, right.fid, np.random.default_rng(3), 300.0)
+    ego = expert_mod.Expert(town, np.random.default_rng(4), right.fid, 10.0, route, 9.0)
+    car = _car(town, lane, 10.0 + expert_mod.FRONT_LENGTH + 9.0 + 2.3, 9.0)
+    car.v0 = 9.0 / lane.speed_limit
+    car.next_check = 1e9  # only the move asked for
+    if cuts_in:
+        car.change_to(right.fid, car.pose()[:2])
+    traffic = Traffic([car], [], [])
+    speeds, lateral = [], []
+    for k in range(16):
+        t = k * DT
+        _, agents = traffic.snapshot(t)
+        if not anticipate:
+            agents.lane_target = None
+        ego.step(DT, t, agents)
+        car.step(DT, t, agent_state([]), -1)
+        speeds.append(ego.v)
+        lateral.append(abs(float(pl.project(right.centerline, right.s, car.pose()[None, :2])[1][0])))
+    assert ego.lc_start < 0  # the expert kept its lane in every variant
+    return np.array(speeds), np.array(lateral), right.width
+
+
+def test_expert_slows_for_a_car_moving_into_its_lane_before_the_car_crosses_the_line(town, two_lanes):
+    stays, lat_stays, width = _drive_past(town, two_lanes, cuts_in=False)
+    cut, lat_cut, _ = _drive_past(town, two_lanes, cuts_in=True)
+    late, _, _ = _drive_past(town, two_lanes, cuts_in=True, anticipate=False)
+    assert np.all(lat_stays > 0.9 * width)  # the car that stays is a lane away throughout
+    crossed = int(np.argmax(lat_cut < width / 2))  # the first step the cutter's centre is over the lane line
+    assert 0 < crossed < len(cut) - 1
+    # from the move's first step the expert is slower than beside a car that stays, and than without anticipating
+    assert cut[0] < stays[0] - 0.05 and cut[0] < late[0] - 0.05
+    assert np.all(cut[:crossed] < late[:crossed] - 0.05)
+    assert cut[crossed] < stays[crossed] - 0.5
+    # without anticipation it brakes only once the car's footprint reaches its corridor: later and harder
+    assert np.min(np.diff(cut)) / DT > np.min(np.diff(late)) / DT
+
+
+def test_without_sideways_moves_the_expert_is_untouched(town, two_lanes):
+    """No lane change under way: no lane targets, the same expert with or without the anticipation."""
+    stays, _, _ = _drive_past(town, two_lanes, cuts_in=False)
+    plain, _, _ = _drive_past(town, two_lanes, cuts_in=False, anticipate=False)
+    assert np.array_equal(stays, plain)
+    lane, _ = two_lanes
+    assert Traffic([_car(town, lane, 30.0, 9.0)], [], []).snapshot(0.0)[1].lane_target is None
+
+
+def test_simulated_default_log_has_no_lane_targets_and_unchanged_expert(monkeypatch):
+    """With cutters and MOBIL off (the default preset) no vehicle moves sideways: the expert's lead is always plain
+    lead_on_path's and its log is the same with the anticipation replaced by it."""
+    town = build_town("us-nv-las-vegas-strip", 0)
+    cfg = TrafficConfig()
+    trace = simulate_log(town, np.random.default_rng([0, 1, 0]), 16, lambda kind, i: f"{kind}{i}", cfg)
+    monkeypatch.setattr(expert_mod.Expert, "_lead", lambda self, centre, half, corridor, agents, horizon:
+                        lead_on_path(self.path, centre, half, corridor, agents, -1, horizon))
+    plain = simulate_log(town, np.random.default_rng([0, 1, 0]), 16, lambda kind, i: f"{kind}{i}", cfg)
+    assert [f.ego_pose.tolist() for f in trace.frames] == [f.ego_pose.tolist() for f in plain.frames]
+    assert [f.flags for f in trace.frames] == [f.flags for f in plain.frames]

@@ -12,6 +12,9 @@ Two things keep its logs scoreable the way real logs are (docs/synthetic_world.m
   or oncoming cars it slows until TTC_HORIZON_S at its current speed and heading stays clear of every box but its
   lead's; inside a junction never below JUNCTION_MIN_SPEED, so it clears the junction before crossing traffic
   gets green instead of crawling through it.
+It anticipates lateral moves: a vehicle changing lanes into its path is its IDM leader from the move's start, at
+the place in the target lane it is moving onto, and behind it the expert eases off (the ACC model's tempered IDM)
+rather than brake hard for a close leader, as a driver who sees a car drift towards its lane does.
 Its imperfections, drawn per log: a late braker (LATE_BRAKER_PROB) brakes later and harder for red lights and
 stopped cars; a lane-offset driver (LANE_OFFSET_PROB) keeps a constant offset of up to LANE_OFFSET_MAX from the
 centre; every driver wobbles a few centimetres and picks its own speed factor and headway.
@@ -19,11 +22,13 @@ centre; every driver wobbles a few centimetres and picks its own speed factor an
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from navsim_io import vehicle
 from navsim_io.synthetic import polyline as pl
-from navsim_io.synthetic.idm import idm_acceleration
+from navsim_io.synthetic.idm import acc_model_acceleration, idm_acceleration
 from navsim_io.synthetic.lane_change import lane_occupants, smooth_offset
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import Town
@@ -210,6 +215,19 @@ class Expert:
             v = min(v, float(np.sqrt(v_turn ** 2 + 2 * decel * max(0.0, start - self.s))))
         return v
 
+    def _lead(self, centre: float, half: float, corridor: float, agents: AgentState,
+              horizon: float) -> tuple[float, float, int]:
+        """The IDM leader (gap, speed, index): the nearest box in the corridor ahead, or a vehicle changing lanes
+        into it, placed where it is moving onto (its target lane's centre, at its arc length): the expert opens the
+        gap from the moment a cut-in starts, as a driver who sees a car drift towards its lane does, instead of
+        braking once the car's footprint reaches its corridor (and, behind such a car, it eases off rather than
+        brake as hard as IDM would for a close leader: acc_model_acceleration)."""
+        lead = lead_on_path(self.path, centre, half, corridor, agents, -1, horizon)
+        if agents.lane_target is None:
+            return lead
+        moving_onto = replace(agents, xy=agents.lane_target[:, :2], heading=agents.lane_target[:, 2])
+        return min(lead, lead_on_path(self.path, centre, half, corridor, moving_onto, -1, horizon))
+
     def _clear_projection_acc(self, t: float, agents: AgentState, lead: int) -> float:
         """Acceleration that keeps TTC_HORIZON_S of straight-ahead driving at the current speed, plus TTC_STANDOFF,
         clear of every box but the lead's (IDM follows that one; +inf when nothing is in the way)."""
@@ -253,9 +271,11 @@ class Expert:
         b = self.comfort_decel
         # the corridor covers the ego's offset from the centreline too (lane offset + wobble), never narrower
         corridor = EGO_WIDTH + 2.0 * (abs(self.lane_offset) + self.wobble[0])
-        gap, v_lead, j = lead_on_path(self.path, centre, half, corridor, agents, -1, horizon)
+        gap, v_lead, j = self._lead(centre, half, corridor, agents, horizon)
         self.last_lead = (gap, v_lead, j)
         acc = idm_acceleration(self.v, v0, gap, v_lead, self.a_max, b, self.headway, 3.0)
+        if agents.lane_target is not None and j >= 0 and np.any(agents.lane_target[j, :2] != agents.xy[j]):
+            acc = acc_model_acceleration(acc, self.v, gap, v_lead, b)  # it is changing lanes: ease off
         stop = red_light_gap(self.path, self.town, centre + half, self.v, t, horizon, agents.approaching)
         self.last_stop_gap = stop
         if np.isfinite(stop):

@@ -49,6 +49,9 @@ class AgentState:
     ids: list[str]
     static: np.ndarray    # (M,) bool: parked / stalled / objects, never going to move
     approaching: frozenset = frozenset()  # (node, arm) with through / right-turn traffic entering the junction
+    # (M, 3) pose each vehicle changing lanes is moving onto (its target lane's centre at its arc length), every
+    # other agent's own pose; None while nobody changes lanes (what the expert anticipates, expert.py)
+    lane_target: np.ndarray | None = None
 
 
 def lead_on_path(path: LanePath, s: float, half_length: float, width: float, agents: AgentState, exclude: int,
@@ -144,10 +147,12 @@ class Vehicle:
     lane_change: lc.LaneChange | None = None   # the move under way onto the path's centreline
     next_check: float = 0.0                    # when it next reconsiders its lane
 
-    def pose(self) -> np.ndarray:
+    def pose(self, settled: bool = False) -> np.ndarray:
+        """Global centre pose (x, y, heading); `settled`: where it will be once its lane change is done (the
+        change's offset left out), at its current arc length."""
         p = self.path.pose(self.s)
         lateral, h = self.lateral, p[2]
-        if self.lane_change is not None:
+        if self.lane_change is not None and not settled:
             offset, slope = self.lane_change.offset(self.s)
             lateral += offset
             p[2] += np.arctan(slope)
@@ -295,8 +300,14 @@ class Traffic:
                                          size=(o.length, o.width, o.height), static=True) for o in self.statics]
         records.extend(self._static_records)
         movers = [(v.path, v.s + v.length / 2, v.v) for v in self.vehicles if not v.stalled] + list(extra_movers)
-        return records, agent_state(records, junction_demand(self.vehicles[0].path.town, movers)
-                                    if self.vehicles else frozenset())
+        state = agent_state(records, junction_demand(self.vehicles[0].path.town, movers) if self.vehicles else
+                            frozenset())
+        if any(v.lane_change is not None for v in self.vehicles):
+            state.lane_target = np.column_stack([state.xy, state.heading])
+            for i, veh in enumerate(self.vehicles):  # the vehicles are the first records
+                if veh.lane_change is not None:
+                    state.lane_target[i] = veh.pose(settled=True)
+        return records, state
 
     def step(self, dt: float, t: float, agents: AgentState, focus: np.ndarray, radius: float = 170.0) -> None:
         """Advance the vehicles; those farther than `radius` from `focus` (the ego) wait, which nobody sees."""
