@@ -45,10 +45,10 @@ planner:
   perception_features: true
   selection_imitation_weight: 0.0
 
-# Loss weights for 10 CPU epochs from scratch (the paper's equal weights: configs/demo_e2e.yaml). Measured on the
-# synthetic navtest (PDMS v1.1; ego-MLP 58.9): equal weights + this planner 52.7; agent 0.1 + score 3: 57.5;
-# + bev 2: 63.5. The box L1 (~10) otherwise dominates the shared encoder's gradient; the BEV semantic map teaches
-# it the drivable area (DAC 74 -> 88.5); the score weight makes the mode choice learn.
+# Loss weights for 10 CPU epochs from scratch (the paper's equal weights: configs/demo_e2e.yaml), chosen on navval
+# over two seeds (docs/cpu_recipe.md, 'Training hyperparameters, re-derived on navval'): mean 64.5 against 63.1 with
+# equal weights. The box L1 (~10) otherwise dominates the shared encoder's gradient; the BEV semantic map teaches it
+# the drivable area; the score weight makes the mode choice learn.
 loss:
   agent_weight: 0.1
   bev_weight: 2.0
