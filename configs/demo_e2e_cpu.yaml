@@ -55,8 +55,8 @@ loss:
   score_weight: 3.0
 
 train:
-  epochs: 10               # measured: ~40-50 s/epoch on the 864 synthetic navtrain scenes (2 shared cores); 14
-                           # epochs did not score better (54.7 vs 57.5 with the same weights)
+  epochs: 10               # ~65 s/epoch on the 1,296 synthetic navtrain scenes on one free core; what the main
+                           # job's 30 minutes allow (not re-swept on navval; the navval curves peak at epochs 4-8)
   monitor: val_pdms        # best.pt by the PDM score of the navval scenes after each epoch (the main job's
   monitor_mode: max        # val_split), not by a loss
   batch_size: 16
