@@ -133,3 +133,9 @@ def test_lidar_perception_widens_the_score_heads_input_and_trains():
         build_agent("demo_e2e", {**CONFIG, "planner": {**CONFIG["planner"], "perception_features": True,
                                                         "perception_lidar": True},
                                  "encoder": {**ENCODER, "lidar_min_x": 0.0}})
+
+
+def test_pdm_scoring_off_may_come_as_yaml_false():
+    assert resolve_planner_config({"pdm_scoring": False})["pdm_scoring"] == "off"  # `pdm_scoring=off` on the CLI
+    with pytest.raises(ValueError, match="pdm_scoring"):
+        resolve_planner_config({"pdm_scoring": True})

@@ -90,6 +90,8 @@ STATUS_VELOCITY = slice(4, 6)  # status_feature = driving_command(4) + velocity(
 def resolve_planner_config(config: dict | None) -> dict:
     """Defaults overlaid with ``config``; an unknown key is an error that names it."""
     resolved = merge(PLANNER_DEFAULTS, config or {}, strict=True, source="planner config")
+    if resolved["pdm_scoring"] is False:  # YAML and key=value overrides read a bare `off` as false
+        resolved["pdm_scoring"] = "off"
     if resolved["motion_prior"] not in MOTION_PRIORS:
         raise ValueError(f"planner config 'motion_prior' = {resolved['motion_prior']!r}; known: {MOTION_PRIORS}")
     if resolved["hybrid_layers"] < 1:
