@@ -75,6 +75,11 @@ def init_runtime(cfg: Mapping[str, Any]) -> tuple[torch.device, DistInfo]:
     return device, info
 
 
+def amp_name(dtype: torch.dtype | None) -> str:
+    """How a run records its precision ('bfloat16', 'float16', 'off'; checkpoint metadata, benchmarks)."""
+    return str(dtype).replace("torch.", "") if dtype else "off"
+
+
 def amp_dtype(amp: Any, device: torch.device) -> torch.dtype | None:
     """Autocast dtype for `train.amp` on this device; None = full precision (always on CPU)."""
     if device.type != "cuda" or amp in ("off", False, None):

@@ -43,9 +43,9 @@ from e2e.checkpoints import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_checkpo
                              save_checkpoint)
 from e2e.curves import write_curves
 from e2e.experiment import Experiment, run_metadata, write_text_atomic
+from e2e.runtime import (DistInfo, ShardSampler, amp_dtype, amp_name, derived_seed, init_runtime, seed_everything,
+                         to_device, worker_init)
 from e2e.weight_average import WeightAverage
-from e2e.runtime import (DistInfo, ShardSampler, amp_dtype, derived_seed, init_runtime, seed_everything, to_device,
-                         worker_init)
 from navsim_io.config import ConfigError, merge
 
 # Every key the `train:` section accepts (unknown keys are errors, via navsim_io.config.merge).
@@ -378,7 +378,7 @@ def fit(
         model = torch.compile(model)
 
     metadata = run_metadata(metric_version=metric_version, config=dict(config), world_size=info.world_size,
-                            device=str(device), amp=str(dtype).replace("torch.", "") if dtype else "off")
+                            device=str(device), amp=amp_name(dtype))
     _print(info, f"[train] {type(agent).__name__} on {device} x{info.world_size}, amp={metadata['amp']}, "
                  f"global batch {cfg['batch_size'] * info.world_size * accumulate}, "
                  f"{batches_per_epoch} batches/epoch, epochs {start_epoch}..{cfg['epochs'] - 1}")

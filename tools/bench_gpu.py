@@ -49,8 +49,8 @@ from demo_cli import run_command
 from e2e.agents import agent_from_checkpoint, build_agent
 from e2e.checkpoints import load_checkpoint
 from e2e.job import job_config, matched_transfuser_config, run_job
-from e2e.runtime import amp_dtype, init_runtime, to_device
-from e2e.summary import dummy_batch, dummy_features, median_seconds, training_step
+from e2e.runtime import amp_dtype, amp_name, init_runtime, to_device
+from e2e.summary import count_parameters, dummy_batch, dummy_features, median_seconds, training_step
 from e2e.training import train_config
 from navsim_io.config import ConfigError, parse_tool_args
 from navsim_io.fileio import atomic_write_bytes
@@ -77,11 +77,6 @@ CHECKS = {"batch": "positive_int", "warmup": "non_negative_int", "repeats": "pos
           "seed": "non_negative_int"}
 FIT_OVERRIDES = ["name=fit_check", "progress=false", "train.epochs=1", "baselines.ego_mlp.enabled=false",
                  "baselines.constant_velocity=false", "baselines.stand_still=false", "render.count=0"]
-
-
-def amp_name(dtype: torch.dtype | None) -> str:
-    """How fit records the precision in a checkpoint's metadata ('bfloat16', 'float16', 'off')."""
-    return str(dtype).replace("torch.", "") if dtype else "off"
 
 
 def device_info(device: torch.device) -> dict:
@@ -120,7 +115,7 @@ def bench_agent(config: dict, cfg: dict, device: torch.device, dtype: torch.dtyp
         if dtype is not None:
             with torch.autocast(device_type=device.type, dtype=dtype):
                 autocast = median_seconds(lambda: agent(single), cfg["repeats"], cfg["warmup"], device)
-    return {"parameters": sum(p.numel() for p in agent.parameters()), "optimised_tensors": len(optimised),
+    return {"parameters": count_parameters(agent), "optimised_tensors": len(optimised),
             "loss": loss, "loss_finite": math.isfinite(loss), "params_without_grad": len(without_grad),
             "without_grad": without_grad[:10], "step_ms": 1e3 * step, "train_samples_per_s": cfg["batch"] / step,
             "peak_memory_mib": peak, "latency_fp32_ms": 1e3 * fp32,

@@ -29,7 +29,7 @@ from demo_cli import run_command
 from e2e.agents.demo import DeMoE2EAgent
 from e2e.layers.mamba import selective_scan
 from e2e.runtime import to_device
-from e2e.summary import dummy_batch, dummy_features, median_seconds, sync, training_step
+from e2e.summary import count_parameters, dummy_batch, dummy_features, median_seconds, sync, training_step
 from navsim_io.config import parse_tool_args, read_yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,10 +59,6 @@ def build_agent(path: str) -> tuple[DeMoE2EAgent, dict]:
     config = read_yaml(path)
     train = config.pop("train", {}) or {}
     return DeMoE2EAgent(config), train
-
-
-def params(module: torch.nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
 
 
 def latency(agent: DeMoE2EAgent, cfg: dict, device: torch.device) -> dict[str, float]:
@@ -145,8 +141,9 @@ def run(argv: list[str] | None) -> int:
         p = agent.config["planner"]
         print(f"\n[{setting}] {cfg[f'{setting}_config']}: K {p['num_modes']}, T {p['num_poses']}, C {p['d_model']}, "
               f"{p['hybrid_layers']} hybrid layers, {p['deform_heads']}x{p['deform_points']} deformable points")
-        print(f"  parameters: encoder {params(agent._transfuser_model):,}, planner {params(agent._planner):,} "
-              f"(TransFuser trajectory head, unused by DeMo: {params(agent._transfuser_model._trajectory_head):,})")
+        encoder, head = agent._transfuser_model, agent._transfuser_model._trajectory_head
+        print(f"  parameters: encoder {count_parameters(encoder):,}, planner {count_parameters(agent._planner):,} "
+              f"(TransFuser trajectory head, unused by DeMo: {count_parameters(head):,})")
         ms = latency(agent, cfg, device)
         print(f"  latency ms: TransFuser {ms['transfuser']:.1f}, its trajectory head {ms['trajectory_head']:.3f}, "
               f"DeMo planner {ms['planner']:.1f}, DeMo agent {ms['demo_agent']:.1f}")

@@ -19,7 +19,7 @@ from shapely.geometry import Polygon
 from shapely.ops import unary_union
 from shapely.prepared import prep
 
-from navsim_io.geometry import absolute_to_relative_se2
+from navsim_io.geometry import absolute_to_relative_se2, box_corners
 from navsim_io.synthetic import polyline as pl
 from navsim_io.synthetic.scenery import BoxPart
 from navsim_io.synthetic.town import LOCATIONS, SIDEWALK_GAP, SIDEWALK_WIDTH, Town
@@ -68,14 +68,6 @@ class Roadside:
         return trucks
 
 
-def _footprint(x: float, y: float, heading: float, length: float, width: float) -> Polygon:
-    c, s = np.cos(heading), np.sin(heading)
-    corners = [(x + c * dx - s * dy, y + s * dx + c * dy)
-               for dx, dy in ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2),
-                              (length / 2, -width / 2))]
-    return Polygon(corners)
-
-
 class _Lot:
     """Where footprints may go: off every map area, inside the town's bounds, clear of what is already placed."""
 
@@ -104,7 +96,7 @@ class _Lot:
         aligned with the lane, if it is free (then reserved); None otherwise."""
         x, y, h = pl.pose_at(lane.centerline, lane.s, np.array([s_mid]))[0]
         x, y = x + np.sin(h) * lateral, y - np.cos(h) * lateral
-        return (float(x), float(y), float(h)) if self.take(_footprint(x, y, h, length, width)) else None
+        return (float(x), float(y), float(h)) if self.take(Polygon(box_corners(x, y, h, length, width))) else None
 
 
 def build_roadside(town: Town, seed: int) -> Roadside:
