@@ -9,6 +9,7 @@ import hashlib
 import json
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 from shapely.geometry import Polygon
@@ -24,7 +25,7 @@ from navsim_io.synthetic.looks import DAY, EXPOSURE_EV, LOOK_WEIGHTS, LOOKS, dra
 from navsim_io.synthetic.occlusion import lead_hidden
 from navsim_io.synthetic.roadside import TRUCK_SIZE, build_roadside
 from navsim_io.synthetic.scenery import BoxPart, agent_parts, frame_parts
-from navsim_io.synthetic.simulation import simulate_log
+from navsim_io.synthetic.simulation import DT, STEPS_PER_FRAME, WARMUP_S, simulate_log
 from navsim_io.synthetic.stats import dataset_statistics
 from navsim_io.synthetic.town import build_town
 from navsim_io.synthetic.writer import ROLES, _World, generate_log, log_jobs, token16
@@ -79,29 +80,56 @@ def _first_hit(origin: np.ndarray, target: np.ndarray, solids: list[BoxPart]) ->
     return int(ray_box_distance(origin, ray[None], solids)[1][0])
 
 
+FRONTMOST_MARGIN = 2  # px: pixels this close to the object's outline are left out (anti-aliasing, JPEG blocks)
+
+
+def _frontmost(full: np.ndarray, without: np.ndarray, alone: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    """Pixels where the object is what the camera shows: the full render has the object's own colour there (as
+    rendered alone) and differs from the render without it and from the bare ground, FRONTMOST_MARGIN px inside.
+
+    Unlike a patch around the object's projected centre, these pixels leave out the outlines of whatever stands in
+    front of it (a ray to the centre can pass just by a car's cabin whose edge the patch's pixels show)."""
+    def differs(a, b, by):
+        return np.abs(a.astype(int) - b).max(axis=-1) > by
+    mask = ~differs(full, alone, 2) & differs(full, without, 40) & differs(full, ground, 40)
+    k = 2 * FRONTMOST_MARGIN + 1
+    return cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8), borderValue=0).astype(bool)
+
+
 def test_parked_trucks_and_buildings_are_where_camera_and_lidar_see_them(small):
-    """Every truck and building part whose centre some front camera sees unblocked (a ray cast against the frame's
-    solids) changes the JPEG there away from the ground-only render, towards a render of that object alone; and
-    LiDAR points fall inside it."""
+    """Every truck and building part within 35 m that a front camera shows: the JPEG on the pixels where it is
+    frontmost (re-rendered as the writer renders the frame, with and without it) has the full render's colour,
+    away from the render without it and from the bare ground; LiDAR points fall inside it where a ray from the
+    LiDAR to its centre is clear."""
     root, _ = small
     town, _, renderers, _, roadside = _World.get("us-nv-las-vegas-strip", SEED, SMALL)
-    rig = camera_rig(SMALL.front_hw, SMALL.other_hw)
     look = draw_look(np.random.default_rng([SEED, ROLES["train"][2], 0]))  # the log's look (sensor stream)
     frames = read_log(root / "navsim_logs" / "trainval" / f"{TRAIN_LOG}.pkl")
     truck_tracks = {token16(SEED, TRAIN_LOG, "truck", k): k for k in range(len(roadside.bays))}
     seen = {"truck": 0, "building": 0}
-    for frame in frames:
+    lidar_seen = {"truck": 0, "building": 0}
+    for i, frame in enumerate(frames):
         pose, anns = _ego_pose(frame), frame["anns"]
+        t = WARMUP_S + i * STEPS_PER_FRAME * DT  # the keyframe's time: the signal heads' colours
         boxes, names, tracks = anns["gt_boxes"], anns["gt_names"], anns["track_tokens"]
         scenery = roadside.parts_near(pose)
-        solids = frame_parts(boxes, names, tracks, town, 0.0, pose, detailed=False) + scenery
-        objects = [(i, agent_parts(boxes[i], "vehicle", t), "truck") for i, t in enumerate(tracks)
-                   if t in truck_tracks]
+        solids = frame_parts(boxes, names, tracks, town, t, pose, detailed=False) + scenery
+        # the writer's camera parts (frame_parts(...) + scenery), and the same without each object
+        drawn = frame_parts(boxes, names, tracks, town, t, pose) + scenery
+        objects = []
+        for j, track in enumerate(tracks):
+            if track in truck_tracks:
+                rest = [k for k in range(len(tracks)) if k != j]
+                without = frame_parts(boxes[rest], [names[k] for k in rest], [tracks[k] for k in rest], town, t,
+                                      pose) + scenery
+                objects.append((j, agent_parts(boxes[j], "vehicle", track), without, "truck"))
         first_scenery = len(solids) - len(scenery)
-        objects += [(first_scenery + k, [p], "building") for k, p in enumerate(scenery) if p.category == "building"]
+        objects += [(first_scenery + k, [p], drawn[:len(drawn) - len(scenery)] + scenery[:k] + scenery[k + 1:],
+                     "building") for k, p in enumerate(scenery) if p.category == "building"]
         cloud = read_pcd(root / "sensor_blobs" / "trainval" / TRAIN_LOG / "MergedPointCloud" /
                          f"{frame['token']}.pcd")
-        for index, obj_parts, kind in objects:
+        renders = {}
+        for index, obj_parts, without_parts, kind in objects:
             solid = solids[index]
             if kind == "truck":
                 k = truck_tracks[tracks[index]]
@@ -111,18 +139,23 @@ def test_parked_trucks_and_buildings_are_where_camera_and_lidar_see_them(small):
             if np.hypot(*solid.center[:2]) > 35.0:
                 continue
             for channel in ("CAM_L0", "CAM_F0", "CAM_R0"):
-                calib, hw = rig[channel]
-                uv, valid = project_points(solid.center[None], calib, hw)
-                u, v = np.round(uv[0]).astype(int)
-                if not valid[0] or not (2 <= u < hw[1] - 2 and 2 <= v < hw[0] - 2) or \
-                        solids[_first_hit(calib.sensor2lidar_translation, solid.center, solids)] is not solid:
+                renderer = renderers[channel]
+                if channel not in renders:
+                    renders[channel] = (renderer.render(pose, [], look), renderer.render(pose, drawn, look),
+                                        read_jpeg(root / "sensor_blobs" / "trainval" / TRAIN_LOG / channel /
+                                                  f"{frame['token']}.jpg").astype(int))
+                ground, full, jpeg = renders[channel]
+                alone = renderer.render(pose, obj_parts, look)
+                if not np.any(alone != ground):
+                    continue  # not in this camera's view
+                without = renderer.render(pose, without_parts, look)
+                mask = _frontmost(full, without, alone, ground)
+                if mask.sum() < 9:
                     continue
-                patch = (slice(v - 1, v + 2), slice(u - 1, u + 2))
-                jpeg = read_jpeg(root / "sensor_blobs" / "trainval" / TRAIN_LOG / channel / f"{frame['token']}.jpg")
-                ground = renderers[channel].render(pose, [], look)
-                alone = renderers[channel].render(pose, obj_parts, look)
-                got, bare, own = (img[patch].reshape(-1, 3).mean(axis=0) for img in (jpeg, ground, alone))
-                assert np.max(np.abs(got - bare)) > 25.0 and np.max(np.abs(got - own)) < 15.0, (kind, channel)
+                got = jpeg[mask]
+                assert np.abs(got - full[mask]).mean(axis=0).max() < 12.0, (kind, channel, i)
+                assert np.abs(got - without[mask]).mean(axis=0).max() > 25.0, (kind, channel, i)
+                assert np.abs(got - ground[mask]).mean(axis=0).max() > 25.0, (kind, channel, i)
                 seen[kind] += 1
             if solids[_first_hit(LIDAR_ORIGIN, solid.center, solids)] is solid:
                 local = cloud[:3] - solid.center[:, None]
@@ -131,7 +164,9 @@ def test_parked_trucks_and_buildings_are_where_camera_and_lidar_see_them(small):
                 inside = (np.abs(along) < solid.size[0] / 2 + 0.1) & (np.abs(across) < solid.size[1] / 2 + 0.1) & \
                     (np.abs(local[2]) < solid.size[2] / 2 + 0.1)
                 assert inside.sum() >= 3, kind
+                lidar_seen[kind] += 1
     assert seen["truck"] >= 2 and seen["building"] >= 10, seen
+    assert lidar_seen["truck"] >= 2 and lidar_seen["building"] >= 10, lidar_seen
 
 
 def test_parked_trucks_leave_the_traffic_as_it_was():

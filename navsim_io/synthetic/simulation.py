@@ -25,7 +25,10 @@ STEPS_PER_FRAME = 2
 WARMUP_S = 3.0
 RECORD_RADIUS = 90.0
 LIGHT_RADIUS = 100.0
-CUT_IN_ROOM = 60.0  # m of the start lane ahead of the ego a cut-in log needs
+CUT_IN_LANE = 75.0     # m: a cut-in log starts on a lane at least this long (room before the junction) ...
+CUT_IN_START = (5.0, 15.0)  # m ... this far into it
+CUTTER_AHEAD = (5.0, 10.0)  # m from the ego's front bumper to the cutter's rear at the start
+CUT_IN_CHECK_S = (1.5, 4.0)  # s after the warm-up the cutter starts looking for its gap
 
 
 @dataclass
@@ -36,11 +39,11 @@ class TrafficConfig:
     lead_brake_prob: float = 0.6     # ... that brakes hard at some point
     brake_prob: float = 0.08         # any other vehicle that brakes hard once
     start_stopped_prob: float = 0.15
-    # a cutter spawned beside the ego (where its start lane has a neighbour); off by default: without traffic lane
-    # changes cutters rarely find their gap (0.3 % of navtest at 0.6) while costing the expert (docs/synthetic_world.md)
+    # the share of logs that start with a cutter beside the ego (from rest, near the start of a multi-lane road); off
+    # by default: it changes the navtest's make-up, and the human stays under 92 with it (docs/synthetic_world.md)
     cut_in_prob: float = 0.0
-    # MOBIL lane changes of all traffic: off by default, they cost the expert 3-4 PDMS points it cannot yet avoid
-    # (docs/synthetic_world.md, 'Lane changes and cut-ins')
+    # MOBIL lane changes of all traffic: off by default, like the cutters (what they do to the human's score:
+    # docs/synthetic_world.md, 'Lane changes and cut-ins')
     lane_changes: bool = False
 
 
@@ -73,15 +76,26 @@ def _choose_start(town: Town, rng: np.random.Generator) -> tuple[int, float]:
     return fid, float(rng.uniform(5.0, length - 35.0))
 
 
+def _choose_cut_in_start(town: Town, rng: np.random.Generator) -> tuple[int, float]:
+    """Near the start of a long lane with a neighbour: the cutter beside the ego has its gap before the junction."""
+    lanes = sorted(f for f, ln in town.lanes.items() if not ln.is_connector and ln.length > CUT_IN_LANE and
+                   (ln.left is not None or ln.right is not None))
+    return lanes[int(rng.integers(len(lanes)))], float(rng.uniform(*CUT_IN_START))
+
+
 def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, cfg: TrafficConfig,
                  parked: tuple[StaticObject, ...] = ()) -> LogTrace:
     """Simulate `num_frames` keyframes; `token(kind, i)` names tracks deterministically; `parked` are extra static
     agents (the parked trucks of roadside.py), drawn elsewhere so that the traffic's own draws stay the same."""
-    start_lane, start_s = _choose_start(town, rng)
+    cut_in = cfg.cut_in_prob > 0 and rng.random() < cfg.cut_in_prob  # no draw when off
+    start_lane, start_s = (_choose_cut_in_start if cut_in else _choose_start)(town, rng)
     duration = WARMUP_S + num_frames * STEPS_PER_FRAME * DT
     route = plan_route(town, start_lane, rng, 600.0)
     lane = town.lanes[start_lane]
-    v_init = 0.0 if rng.random() < cfg.start_stopped_prob else float(rng.uniform(0.5, 0.9)) * lane.speed_limit
+    # a cut-in log starts from rest (traffic pulling away), so that the ego is still well before the junction when
+    # the cutter looks for its gap after the warm-up
+    v_init = 0.0 if cut_in or rng.random() < cfg.start_stopped_prob else \
+        float(rng.uniform(0.5, 0.9)) * lane.speed_limit
     ego = Expert(town, rng, start_lane, start_s, route, v_init)
     start_xy = ego.path.pose(start_s)[:2]
     traffic = spawn_traffic(town, rng, token, cfg.density, cfg.pedestrians, start_xy)
@@ -91,9 +105,6 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
             veh.brake_at = float(rng.uniform(0.0, duration))
             veh.brake_decel = float(rng.uniform(3.0, 6.0))
             veh.brake_hold = float(rng.uniform(0.5, 3.0))
-    # a cut-in needs a neighbour lane and room before the junction
-    cut_in = cfg.cut_in_prob > 0 and rng.random() < cfg.cut_in_prob and \
-        (lane.left is not None or lane.right is not None) and lane.length - start_s > CUT_IN_ROOM  # no draw when off
     if rng.random() < cfg.lead_prob:
         gap = float(rng.uniform(30.0, 45.0) if cut_in else rng.uniform(14.0, 40.0))  # room for the cutter
         lead_s = start_s + gap
@@ -137,18 +148,18 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
 
 def _add_cutter(town: Town, rng: np.random.Generator, token, traffic: Traffic, ego: Expert) -> None:
     """A vehicle in a neighbour lane just ahead of the ego, driving a little faster than it along its route, that
-    cuts in from 0.5-3 s after the warm-up on, once 5-25 m ahead with a safe gap (lane_change.py)."""
+    cuts in from CUT_IN_CHECK_S after the warm-up on, once 5-25 m ahead with a safe gap (lane_change.py)."""
     lane = town.lanes[ego.current_lane()]
     sides = [n for n in (lane.left, lane.right) if n is not None]
     target = town.lanes[sides[int(rng.integers(len(sides)))]]
     s_beside = float(pl.project(target.centerline, target.s, ego.path.pose(ego.s)[None, :2])[0][0])
     path = LanePath(town, plan_lanes(town, target.fid, ego.route))
-    s = s_beside + float(rng.uniform(9.0, 14.0))  # its rear 3-8 m ahead of the ego's front
+    ln, wd, ht = draw_size(rng, "vehicle")
+    s = s_beside + FRONT_LENGTH + ln / 2 + float(rng.uniform(*CUTTER_AHEAD))
     xy = path.pose(s)[:2]
     traffic.vehicles = [v for v in traffic.vehicles if np.linalg.norm(v.pose()[:2] - xy) > 10.0]
-    ln, wd, ht = draw_size(rng, "vehicle")
     cutter = Vehicle(token("cutter", 0), "vehicle", path, s, ego.v, ego.speed_factor + float(rng.uniform(0.03, 0.1)),
-                     ln, wd, ht, cutter=True, next_check=WARMUP_S + float(rng.uniform(0.5, 3.0)),
+                     ln, wd, ht, cutter=True, next_check=WARMUP_S + float(rng.uniform(*CUT_IN_CHECK_S)),
                      rng=np.random.default_rng(rng.integers(2 ** 32)))
     traffic.vehicles.append(cutter)
 
