@@ -32,7 +32,11 @@ planner:
   mode_cross_layers: 1
   mode_self_layers: 1
   hybrid_layers: 2
-  deform_heads: 4
+  # Chosen on navval over three seeds (docs/cpu_recipe.md, 'Choices made on validation'): without the deformable
+  # attention over the BEV map the planner scores 68.7 +- 2.0 against 64.5 +- 0.9 (paired +4.2 [+0.2, +8.1]): ten
+  # epochs do not teach the dense BEV map enough for its sampled features to pay. The paper setting keeps it.
+  deformable_attention: false
+  deform_heads: 4          # used only with deformable_attention: true
   deform_points: 4
   bev_channels: 32
   ego_norm: true           # F_ego LayerNorm'd: raw status (m/s, one-hot) + the encoder's ego query

@@ -130,6 +130,8 @@ def test_config_files_build_their_agents():
             agent = build_agent(config["agent"], config)
         planner = agent.config["planner"]
         assert (planner["num_modes"], planner["num_poses"], planner["d_model"]) == (modes, 8, width)
+        # the paper's planner samples the BEV map; the CPU recipe leaves that out (chosen on navval)
+        assert hasattr(agent._planner.hybrid[0], "deform") == (name == "demo_e2e")
         assert isinstance(train["batch_size"], int)
     paper = load_config(configs / "demo_e2e.yaml")
     assert (paper["lr"], paper["weight_decay"], paper["train"]["batch_size"], paper["train"]["epochs"]) == \
