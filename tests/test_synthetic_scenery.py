@@ -305,7 +305,8 @@ def test_occluded_lead_share_counts_current_frame_and_four_seconds():
     def frame(k, occluded):
         return {"token": f"t{k}", "pose": [float(k), 0.0, 0.0], "velocity": [2.0, 0.0], "command": 1,
                 "speed": 2.0, "lead_track": None, "lead_speed": None, "lead_stopped": False, "red_light": False,
-                "turn": "", "lane_change": False, "cut_in": False, "occluded_lead": occluded, "look": "dusk"}
+                "turn": "", "lane_change": False, "cut_in": False, "occluded_lead": occluded, "jaywalker": False,
+                "look": "dusk"}
     frames = [frame(k, k == 12) for k in range(20)]
     windows = [{"log_name": "a", "token": frames[c]["token"], "current": frames[c], "future": frames[c + 1: c + 9]}
                for c in range(3, 11)]  # current frames 3..10: frame 12 is within 4 s of currents 4..10

@@ -14,7 +14,9 @@ Two things keep its logs scoreable the way real logs are (docs/synthetic_world.m
   gets green instead of crawling through it.
 It anticipates lateral moves: a vehicle changing lanes into its path is its IDM leader from the move's start, at
 the place in the target lane it is moving onto, and behind it the expert eases off (the ACC model's tempered IDM)
-rather than brake hard for a close leader, as a driver who sees a car drift towards its lane does.
+rather than brake hard for a close leader, as a driver who sees a car drift towards its lane does; a jaywalker on
+its way across the road is its leader wherever it will walk in the next few seconds (jaywalker.py), so it brakes
+for someone stepping off the kerb towards its lane and waits until they have crossed.
 Its imperfections, drawn per log: a late braker (LATE_BRAKER_PROB) brakes later and harder for red lights and
 stopped cars; a lane-offset driver (LANE_OFFSET_PROB) keeps a constant offset of up to LANE_OFFSET_MAX from the
 centre; every driver wobbles a few centimetres and picks its own speed factor and headway.
@@ -29,6 +31,7 @@ import numpy as np
 from navsim_io import vehicle
 from navsim_io.synthetic import polyline as pl
 from navsim_io.synthetic.idm import acc_model_acceleration, idm_acceleration
+from navsim_io.synthetic.jaywalker import crossing_lead
 from navsim_io.synthetic.lane_change import lane_occupants, smooth_offset
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import Town
@@ -186,8 +189,9 @@ class Expert:
                 target = None
         else:
             gap, v_lead, j = self.last_lead
+            # (a jaywalker in the way is waited for, not driven round)
             blocked = j >= 0 and gap < 35.0 and (agents.static[j] or v_lead < 2.5) and not \
-                np.isfinite(self.last_stop_gap)
+                np.isfinite(self.last_stop_gap) and j not in agents.crossers()
             want_random = to_end > 60.0 and self.rng.random() < 0.02 * dt
             if blocked or want_random:
                 options = [n for n in sides if n in good or to_end > 90.0]
@@ -223,10 +227,12 @@ class Expert:
         braking once the car's footprint reaches its corridor (and, behind such a car, it eases off rather than
         brake as hard as IDM would for a close leader: acc_model_acceleration)."""
         lead = lead_on_path(self.path, centre, half, corridor, agents, -1, horizon)
-        if agents.lane_target is None:
-            return lead
-        moving_onto = replace(agents, xy=agents.lane_target[:, :2], heading=agents.lane_target[:, 2])
-        return min(lead, lead_on_path(self.path, centre, half, corridor, moving_onto, -1, horizon))
+        if agents.lane_target is not None:
+            moving_onto = replace(agents, xy=agents.lane_target[:, :2], heading=agents.lane_target[:, 2])
+            lead = min(lead, lead_on_path(self.path, centre, half, corridor, moving_onto, -1, horizon))
+        if agents.crossing is not None:  # a jaywalker: where its walk meets the path (jaywalker.py)
+            lead = min(lead, crossing_lead(self.path, centre, half, corridor, agents, horizon))
+        return lead
 
     def _clear_projection_acc(self, t: float, agents: AgentState, lead: int) -> float:
         """Acceleration that keeps TTC_HORIZON_S of straight-ahead driving at the current speed, plus TTC_STANDOFF,

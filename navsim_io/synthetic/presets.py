@@ -83,6 +83,7 @@ PRESET_RULES: dict[str, Rule] = {
     "traffic.lead_brake_prob": PROBABILITY,
     "traffic.brake_prob": PROBABILITY,
     "traffic.cut_in_prob": PROBABILITY,
+    "traffic.jaywalker_prob": PROBABILITY,
     "traffic.start_stopped_prob": PROBABILITY,
 }
 
@@ -151,7 +152,7 @@ class Preset:
 # trainval logs (model choices are made there, never on navtest).
 PRESETS = {
     "tiny": Preset("tiny", 1, 1, 30, (144, 256), (36, 64), LidarSpec(rings=16, azimuth_steps=360, max_range=60.0),
-                   TrafficConfig(pedestrians=40, lane_changes=True, cut_in_prob=0.6), val_logs=1,
+                   TrafficConfig(pedestrians=40, lane_changes=True, cut_in_prob=0.6, jaywalker_prob=1.0), val_logs=1,
                    scenery=SceneryConfig(looks=True, occluders=True)),  # tests cover them
     "default": Preset("default", 48, 64, 40, (270, 480), (90, 160), LidarSpec(rings=16, azimuth_steps=400,
                                                                               max_range=64.0), val_logs=16),

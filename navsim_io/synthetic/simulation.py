@@ -15,6 +15,7 @@ from navsim_io.geometry import rotate_vectors, wrap_angle
 from navsim_io.synthetic import polyline as pl
 from navsim_io.synthetic.expert import (EGO_HEIGHT, EGO_LENGTH, EGO_WIDTH, FRONT_LENGTH, REAR_AXLE_TO_CENTER,
                                         Expert, plan_lanes, plan_route)
+from navsim_io.synthetic.jaywalker import on_road_ahead, place_jaywalker, road_area
 from navsim_io.synthetic.lane_change import CUT_IN_GAP
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import Town
@@ -45,6 +46,9 @@ class TrafficConfig:
     # MOBIL lane changes of all traffic: off by default, like the cutters (what they do to the human's score:
     # docs/synthetic_world.md, 'Lane changes and cut-ins')
     lane_changes: bool = False
+    # the share of logs with a jaywalker crossing in front of the ego away from any crosswalk (jaywalker.py); off by
+    # default like the cutters (what it does to the benchmark: docs/synthetic_world.md, 'Jaywalkers')
+    jaywalker_prob: float = 0.0
 
 
 @dataclass
@@ -123,9 +127,16 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
         traffic.vehicles.append(lead)
     if cut_in:
         _add_cutter(town, rng, token, traffic, ego)
+    if cfg.jaywalker_prob > 0 and rng.random() < cfg.jaywalker_prob:  # no draw when off
+        jaywalker = place_jaywalker(town, np.random.default_rng(rng.integers(2 ** 32)), ego.path, ego.s,
+                                    [o.pose[:2] for o in traffic.statics] +
+                                    [v.pose()[:2] for v in traffic.vehicles if v.stalled], token("jaywalker", 0))
+        if jaywalker is not None:
+            traffic.jaywalkers.append(jaywalker)
     for veh in traffic.vehicles:
         veh.mobil = cfg.lane_changes
 
+    road = road_area(town)
     n_steps = int(round(duration / DT))
     first_record = int(round(WARMUP_S / DT))
     poses, frames = [], []
@@ -135,7 +146,7 @@ def simulate_log(town: Town, rng: np.random.Generator, num_frames: int, token, c
         ego_pose = ego.pose(t)
         poses.append(ego_pose)
         if step >= first_record and (step - first_record) % STEPS_PER_FRAME == 0 and len(frames) < num_frames:
-            frames.append(_keyframe(town, ego, t, ego_pose, records, agents, traffic.vehicles))
+            frames.append(_keyframe(town, road, ego, t, ego_pose, records, agents, traffic.vehicles))
         if len(frames) == num_frames and step > first_record + (num_frames - 1) * STEPS_PER_FRAME + 1:
             break
         ego_agent = dict(track="ego", category="vehicle", pose=_ego_center(ego_pose), speed=ego.v,
@@ -184,7 +195,7 @@ def _ego_center(rear_axle_pose: np.ndarray) -> np.ndarray:
     return p
 
 
-def _keyframe(town: Town, ego: Expert, t: float, ego_pose: np.ndarray, records: list[dict], agents,
+def _keyframe(town: Town, road, ego: Expert, t: float, ego_pose: np.ndarray, records: list[dict], agents,
               vehicles: list[Vehicle]) -> FrameState:
     near = [r for r in records if np.linalg.norm(r["pose"][:2] - ego_pose[:2]) < RECORD_RADIUS]
     lights = [(fid, town.light_state(fid, t)) for fid in town.signalled_connectors()
@@ -199,6 +210,7 @@ def _keyframe(town: Town, ego: Expert, t: float, ego_pose: np.ndarray, records: 
         "turn": lane.turn if lane.is_connector and lane.turn in ("left", "right") else "",
         "lane_change": ego.in_lane_change(t),
         "cut_in": _cut_in(ego, ego_pose, vehicles),
+        "jaywalker": on_road_ahead(road, ego_pose, near),
         "speed": float(ego.v),
     }
     return FrameState(t=t, ego_pose=ego_pose.copy(), agents=[dict(r) for r in near], lights=lights, flags=flags)

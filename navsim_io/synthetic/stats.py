@@ -129,8 +129,9 @@ def dataset_statistics(windows: list[dict]) -> dict:
 
     turn = the ego is on a left/right-turn lane connector of a junction; lane_change = the ego's lane change is under
     way; cut_in = another vehicle is changing into the ego's lane 5-25 m ahead of it (simulation.py); occluded_lead =
-    the ego's lead (within 40 m) is hidden from its roof LiDAR by another part (occlusion.py). `look` holds the
-    share of scenes per camera look (looks.py).
+    the ego's lead (within 40 m) is hidden from its roof LiDAR by another part (occlusion.py); jaywalker = a
+    pedestrian is on the road (a roadblock, not a crosswalk) within 30 m ahead of the ego (jaywalker.py). `look`
+    holds the share of scenes per camera look (looks.py).
     """
     n = len(windows)
     if n == 0:
@@ -139,7 +140,8 @@ def dataset_statistics(windows: list[dict]) -> dict:
     speeds = np.array([w["current"]["speed"] for w in windows])
     hist = np.histogram(speeds, bins=SPEED_BINS)[0] / n
     events = {"braking_or_stopped_lead": 0, "braking_lead": 0, "stopped_lead": 0, "red_light": 0, "turn": 0,
-              "heading_change_over_30deg": 0, "lane_change": 0, "cut_in": 0, "occluded_lead": 0}
+              "heading_change_over_30deg": 0, "lane_change": 0, "cut_in": 0, "occluded_lead": 0,
+              "jaywalker": 0}
     for w in windows:
         span = [w["current"]] + w["future"]
         braking = _lead_braking(span)
@@ -154,6 +156,7 @@ def dataset_statistics(windows: list[dict]) -> dict:
         events["lane_change"] += any(f["lane_change"] for f in span)
         events["cut_in"] += any(f["cut_in"] for f in span)
         events["occluded_lead"] += any(f["occluded_lead"] for f in span)
+        events["jaywalker"] += any(f["jaywalker"] for f in span)
     return {
         "scenes": n,
         "logs": len({w["log_name"] for w in windows}),

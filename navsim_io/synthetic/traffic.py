@@ -3,7 +3,7 @@
 This is what makes planning hard in NAVSIM's ways: leads that brake hard, queues behind red lights and stalled
 cars, cyclists to follow, pedestrians walking and crossing (at crosswalks and mid-block), cones and barriers
 closing a lane. Vehicles react to whatever occupies their path ahead (any agent, of any kind) and to red lights;
-pedestrians do not react, so vehicles must.
+pedestrians do not react, so vehicles must. Jaywalkers (jaywalker.py) are stepped and recorded here too.
 """
 
 from __future__ import annotations
@@ -52,6 +52,15 @@ class AgentState:
     # (M, 3) pose each vehicle changing lanes is moving onto (its target lane's centre at its arc length), every
     # other agent's own pose; None while nobody changes lanes (what the expert anticipates, expert.py)
     lane_target: np.ndarray | None = None
+    # (M, 4) (x, y, heading, length) of one box over where each jaywalker on its way across the road will walk
+    # (jaywalker.py), every other agent's own box; None while no jaywalker is on its way
+    crossing: np.ndarray | None = None
+
+    def crossers(self) -> np.ndarray:
+        """Indices of the jaywalkers on their way across the road (their `crossing` row is their walk)."""
+        if self.crossing is None:
+            return np.zeros(0, dtype=int)
+        return np.nonzero(self.crossing[:, 3] != self.length)[0]
 
 
 def lead_on_path(path: LanePath, s: float, half_length: float, width: float, agents: AgentState, exclude: int,
@@ -283,6 +292,7 @@ class Traffic:
     vehicles: list[Vehicle]
     pedestrians: list[Pedestrian]
     statics: list[StaticObject]
+    jaywalkers: list = field(default_factory=list)  # jaywalker.Jaywalker (that module builds on this one)
 
     def snapshot(self, t: float, extra_movers=()) -> tuple[list[dict], AgentState]:
         """Box records of every agent at time t and the AgentState vehicles react to."""
@@ -295,6 +305,10 @@ class Traffic:
             p, v = ped.state()
             records.append(dict(track=ped.track, category="pedestrian", pose=p, speed=v,
                                 size=(ped.length, ped.width, ped.height), static=False))
+        for jw in self.jaywalkers:
+            p, v = jw.state()
+            records.append(dict(track=jw.track, category="pedestrian", pose=p, speed=v,
+                                size=(jw.length, jw.width, jw.height), static=False))
         if getattr(self, "_static_records", None) is None:
             self._static_records = [dict(track=o.track, category=o.category, pose=o.pose, speed=0.0,
                                          size=(o.length, o.width, o.height), static=True) for o in self.statics]
@@ -307,6 +321,12 @@ class Traffic:
             for i, veh in enumerate(self.vehicles):  # the vehicles are the first records
                 if veh.lane_change is not None:
                     state.lane_target[i] = veh.pose(settled=True)
+        if any(jw.on_its_way() for jw in self.jaywalkers):
+            state.crossing = np.column_stack([state.xy, state.heading, state.length])
+            first = len(self.vehicles) + len(self.pedestrians)
+            for k, jw in enumerate(self.jaywalkers):
+                if jw.on_its_way():
+                    state.crossing[first + k] = jw.sweep()
         return records, state
 
     def step(self, dt: float, t: float, agents: AgentState, focus: np.ndarray, radius: float = 170.0) -> None:
@@ -315,25 +335,40 @@ class Traffic:
             if np.sum((agents.xy[i] - focus) ** 2) < radius * radius:
                 veh.step(dt, t, agents, i)
         first = len(self.vehicles)
-        if not self.pedestrians:
-            return
-        ped_xy = agents.xy[first: first + len(self.pedestrians)]
-        ped_h = agents.heading[first: first + len(self.pedestrians)]
-        ahead = ped_xy + 1.2 * np.stack([np.cos(ped_h), np.sin(ped_h)], axis=1)
-        cars = agents.length >= 1.5
-        rel = ahead[:, None, :] - agents.xy[None, cars]
-        ch, sh = np.cos(agents.heading[cars]), np.sin(agents.heading[cars])
-        along = rel[..., 0] * ch + rel[..., 1] * sh
-        across = -rel[..., 0] * sh + rel[..., 1] * ch
-        half = 0.5 * agents.length[None, cars] + 0.8
-        # the car's box and, for a moving car, where it will be in the next PED_LOOK_S
-        reach = half + agents.speed[None, cars] * PED_LOOK_S
-        blocked = np.any((along > -half) & (along < reach) &
-                         (np.abs(across) < 0.5 * agents.width[None, cars] + 0.8), axis=1)
-        walking = agents.speed[first: first + len(self.pedestrians)] > 0
-        for ped, stop in zip(self.pedestrians, blocked & walking):
-            if not stop:
-                ped.clock += dt
+        look = np.full(len(agents.ids), PED_LOOK_S)
+        n = len(self.pedestrians)
+        if n:
+            blocked = _way_blocked(agents, first, n, look)
+            walking = agents.speed[first: first + n] > 0
+            for ped, stop in zip(self.pedestrians, blocked & walking):
+                if not stop:
+                    ped.clock += dt
+        if self.jaywalkers:
+            e = agents.ids.index("ego") if "ego" in agents.ids else -1
+            if e >= 0:
+                look[e] = 0.0  # a jaywalker does not let the ego pass, but does not walk into it either
+            blocked = _way_blocked(agents, first + n, len(self.jaywalkers), look)
+            ego = (agents.xy[e], float(agents.heading[e]), float(agents.speed[e])) if e >= 0 else None
+            for jw, stop in zip(self.jaywalkers, blocked):
+                jw.step(dt, bool(stop), ego)
+
+
+def _way_blocked(agents: AgentState, first: int, n: int, look: np.ndarray) -> np.ndarray:
+    """(n,) whether the walkers at agents[first: first + n] would step (1.2 m ahead) into a car's box or where
+    a moving car will be within its `look` (M,) seconds."""
+    cars = agents.length >= 1.5
+    xy = agents.xy[first: first + n]
+    h = agents.heading[first: first + n]
+    ahead = xy + 1.2 * np.stack([np.cos(h), np.sin(h)], axis=1)
+    rel = ahead[:, None, :] - agents.xy[None, cars]
+    ch, sh = np.cos(agents.heading[cars]), np.sin(agents.heading[cars])
+    along = rel[..., 0] * ch + rel[..., 1] * sh
+    across = -rel[..., 0] * sh + rel[..., 1] * ch
+    half = 0.5 * agents.length[None, cars] + 0.8
+    # the car's box and, for a moving car, where it will be in the next `look` seconds
+    reach = half + agents.speed[None, cars] * look[None, cars]
+    return np.any((along > -half) & (along < reach) & (np.abs(across) < 0.5 * agents.width[None, cars] + 0.8),
+                  axis=1)
 
 
 def junction_demand(town: Town, movers: list[tuple[LanePath, float, float]]) -> frozenset:
