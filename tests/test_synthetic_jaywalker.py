@@ -14,11 +14,16 @@ from navsim_io.synthetic import generate_dataset, get_preset, presets
 from navsim_io.synthetic.jaywalker import Jaywalker
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.simulation import DT, TrafficConfig, simulate_log
-from navsim_io.synthetic.stats import dataset_statistics
 from navsim_io.synthetic.town import build_town
 from navsim_io.synthetic.traffic import Traffic, agent_state
 from navsim_io.synthetic.writer import token16
-from navsim_io.vehicle import FRONT_LENGTH, HALF_LENGTH, LENGTH, REAR_AXLE_TO_CENTER, WIDTH
+from navsim_io.vehicle import (
+    FRONT_LENGTH,
+    HALF_LENGTH,
+    LENGTH,
+    REAR_AXLE_TO_CENTER,
+    WIDTH,
+)
 
 CFG = TrafficConfig(jaywalker_prob=1.0)
 TRACK = "jaywalker0"
@@ -193,14 +198,3 @@ def test_jaywalker_is_annotated_with_its_velocity_and_counted(tmp_path):
     errors = [np.linalg.norm((positions[i] - positions[i - 1]) / 0.5 - velocities[i]) for i in steady]
     assert np.median(errors) < 0.05 and np.mean(np.array(errors) < 0.1) > 0.8  # the motion the boxes show
 
-
-def test_jaywalker_share_counts_current_frame_and_four_seconds():
-    def frame(k, on_road):
-        return {"token": f"t{k}", "pose": [float(k), 0.0, 0.0], "velocity": [2.0, 0.0], "command": 1,
-                "speed": 2.0, "lead_track": None, "lead_speed": None, "lead_stopped": False, "red_light": False,
-                "turn": "", "lane_change": False, "cut_in": False, "occluded_lead": False, "jaywalker": on_road,
-                "look": "day"}
-    frames = [frame(k, k == 12) for k in range(20)]
-    windows = [{"log_name": "a", "token": frames[c]["token"], "current": frames[c], "future": frames[c + 1: c + 9]}
-               for c in range(3, 11)]  # frame 12 is within 4 s of current frames 4..10
-    assert dataset_statistics(windows)["share"]["jaywalker"] == pytest.approx(7 / 8, abs=1e-4)

@@ -301,17 +301,19 @@ def test_lead_hidden_when_most_sight_lines_are_cut():
     assert not lead_hidden([aside, lead], 1)
 
 
-def test_occluded_lead_share_counts_current_frame_and_four_seconds():
-    def frame(k, occluded):
+@pytest.mark.parametrize("kind", ["occluded_lead", "jaywalker"])
+def test_frame_kind_share_counts_current_frame_and_four_seconds(kind):
+    def frame(k, flagged):
         return {"token": f"t{k}", "pose": [float(k), 0.0, 0.0], "velocity": [2.0, 0.0], "command": 1,
                 "speed": 2.0, "lead_track": None, "lead_speed": None, "lead_stopped": False, "red_light": False,
-                "turn": "", "lane_change": False, "cut_in": False, "occluded_lead": occluded, "jaywalker": False,
-                "look": "dusk"}
+                "turn": "", "lane_change": False, "cut_in": False, "occluded_lead": False, "jaywalker": False,
+                kind: flagged, "look": "dusk"}
     frames = [frame(k, k == 12) for k in range(20)]
     windows = [{"log_name": "a", "token": frames[c]["token"], "current": frames[c], "future": frames[c + 1: c + 9]}
                for c in range(3, 11)]  # current frames 3..10: frame 12 is within 4 s of currents 4..10
     stats = dataset_statistics(windows)
-    assert stats["share"]["occluded_lead"] == pytest.approx(7 / 8, abs=1e-4)
+    assert stats["share"][kind] == pytest.approx(7 / 8, abs=1e-4)
+    assert all(v == 0 for k, v in stats["share"].items() if k in ("occluded_lead", "jaywalker") and k != kind)
     assert stats["look"] == {"dusk": 1.0}
 
 
