@@ -72,6 +72,10 @@ BAD_ARGS = {
     "out=": "option 'out' must be a directory path",
     "out=[a]": "option 'out'",
     "frame_per_log=30": "unknown config key 'frame_per_log'",
+    "cut_ins=1.5": "option 'cut_ins'",
+    "cut_ins=often": "option 'cut_ins'",
+    "jaywalkers=-0.1": "option 'jaywalkers'",
+    "lane_changes=maybe": "option 'lane_changes'",
 }
 
 
@@ -106,6 +110,18 @@ def test_make_synthetic_tiny_with_overrides_writes_a_dataset(tmp_path, data_env,
     assert info["preset"]["frames_per_log"] == 14 and info["seed"] == 2
     assert info["statistics"]["navtrain"]["scenes"] == 1  # 14 frames: exactly one scene
     assert not (out / writer.PARTIAL).exists()
+
+
+def test_make_synthetic_traffic_switches_reach_the_preset():
+    """cut_ins / lane_changes / jaywalkers replace only those TrafficConfig fields; unset, the preset's own."""
+    tool = _tool()
+    preset = presets.tool_preset(dict(tool.DEFAULTS, cut_ins=0.5, lane_changes=True, jaywalkers=0.2))
+    default = presets.PRESETS["default"].traffic
+    assert (preset.traffic.cut_in_prob, preset.traffic.lane_changes, preset.traffic.jaywalker_prob) == (0.5, True, 0.2)
+    assert dataclasses.replace(preset.traffic, cut_in_prob=0.0, lane_changes=False, jaywalker_prob=0.0) == default
+    assert presets.tool_preset(dict(tool.DEFAULTS)).traffic == default
+    tiny = presets.tool_preset(dict(tool.DEFAULTS, preset="tiny", jaywalkers=0))
+    assert tiny.traffic == dataclasses.replace(presets.PRESETS["tiny"].traffic, jaywalker_prob=0.0)
 
 
 # -------------------------------------------------------------------------------------- presets: every field

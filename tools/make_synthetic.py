@@ -5,7 +5,10 @@
 preset: tiny (tests, seconds) | default (the main job's data) | large (docs/synthetic_world.md has their sizes).
 train_logs / val_logs / test_logs / frames_per_log override the preset's sizes (navval, the validation split, is
 filtered from the val logs like navtest). looks=true|false / occluders=true|false turn the preset's camera looks
-and roadside occluders on or off (both off in default, on in tiny and large). out defaults to the project's data
+and roadside occluders on or off (both off in default, on in tiny and large). cut_ins=P (the share of logs with a
+car cutting in front of the ego), lane_changes=true|false (MOBIL lane changes of the traffic) and jaywalkers=P (the
+share of logs with a pedestrian crossing ahead away from crosswalks) set the harder traffic (all off in default and
+large; cut_ins=0.6 lane_changes=true jaywalkers=1 in tiny; docs/synthetic_world.md measures them). out defaults to the project's data
 dir ($DEMO_E2E_DATA or <repo>/data/synthetic). Same seed -> byte-identical dataset, whatever the number of workers.
 Prints the statistics that are also stored in <out>/synthetic_dataset.json.
 """
@@ -28,7 +31,8 @@ ON_INTERRUPT = ("rerun the same command to generate the dataset again (the inter
                 "synthetic_dataset.partial, is never used as a dataset, and is replaced)")
 
 DEFAULTS = {"preset": "default", "seed": 0, "out": None, "workers": 2, "train_logs": None, "val_logs": None,
-            "test_logs": None, "frames_per_log": None, "looks": None, "occluders": None}
+            "test_logs": None, "frames_per_log": None, "looks": None, "occluders": None,
+            "cut_ins": None, "lane_changes": None, "jaywalkers": None}
 
 
 def _dir_size(path) -> int:
@@ -61,7 +65,9 @@ def generate(argv) -> int:
           f"{preset.frames_per_log} "
           f"frames, front cameras {preset.front_hw[1]}x{preset.front_hw[0]}, others {preset.other_hw[1]}x"
           f"{preset.other_hw[0]}, LiDAR {preset.lidar.rings}x{preset.lidar.azimuth_steps} beams, looks "
-          f"{switch[preset.scenery.looks]}, occluders {switch[preset.scenery.occluders]} -> {out}")
+          f"{switch[preset.scenery.looks]}, occluders {switch[preset.scenery.occluders]}, cut-ins "
+          f"{preset.traffic.cut_in_prob:g}, lane changes {switch[preset.traffic.lane_changes]}, jaywalkers "
+          f"{preset.traffic.jaywalker_prob:g} -> {out}")
     start = time.perf_counter()
     meta = generate_dataset(out, preset, seed=cfg["seed"], workers=cfg["workers"], progress=True)
     elapsed = max(time.perf_counter() - start, 1e-9)

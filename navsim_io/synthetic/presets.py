@@ -186,7 +186,12 @@ TOOL_RULES: dict[str, Rule] = {
     "frames_per_log": int_rule(MIN_FRAMES_PER_LOG, optional=True, why=FRAMES_WHY),
     "looks": lambda value, name: check_bool(value, name, optional=True),
     "occluders": lambda value, name: check_bool(value, name, optional=True),
+    "cut_ins": lambda value, name: None if value is None else PROBABILITY(value, name),
+    "lane_changes": lambda value, name: check_bool(value, name, optional=True),
+    "jaywalkers": lambda value, name: None if value is None else PROBABILITY(value, name),
 }
+# make_synthetic's traffic switches -> TrafficConfig fields
+TRAFFIC_SWITCHES = {"cut_ins": "cut_in_prob", "lane_changes": "lane_changes", "jaywalkers": "jaywalker_prob"}
 
 
 def get_preset(name: str, /, **overrides) -> Preset:
@@ -203,10 +208,13 @@ def get_preset(name: str, /, **overrides) -> Preset:
 
 def tool_preset(cfg: dict[str, Any]) -> Preset:
     """The preset tools/make_synthetic.py asks for: its keys checked against TOOL_RULES (and written back into `cfg`
-    normalised), then the logs / frames / scenery overrides applied (the result is checked against PRESET_RULES)."""
+    normalised), then the logs / frames / scenery / traffic overrides applied (the result is checked against PRESET_RULES)."""
     cfg.update(apply_rules(cfg, TOOL_RULES))
     overrides = {k: cfg[k] for k in ("train_logs", "val_logs", "test_logs", "frames_per_log") if cfg[k] is not None}
     switches = {k: cfg[k] for k in ("looks", "occluders") if cfg[k] is not None}
     if switches:
         overrides["scenery"] = replace(PRESETS[cfg["preset"]].scenery, **switches)
+    traffic = {field: cfg[key] for key, field in TRAFFIC_SWITCHES.items() if cfg[key] is not None}
+    if traffic:
+        overrides["traffic"] = replace(PRESETS[cfg["preset"]].traffic, **traffic)
     return get_preset(cfg["preset"], **overrides)
