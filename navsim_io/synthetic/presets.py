@@ -208,7 +208,8 @@ def get_preset(name: str, /, **overrides) -> Preset:
 
 def tool_preset(cfg: dict[str, Any]) -> Preset:
     """The preset tools/make_synthetic.py asks for: its keys checked against TOOL_RULES (and written back into `cfg`
-    normalised), then the logs / frames / scenery / traffic overrides applied (the result is checked against PRESET_RULES)."""
+    normalised), then the logs / frames / scenery / traffic overrides applied (the result is checked against
+    PRESET_RULES)."""
     cfg.update(apply_rules(cfg, TOOL_RULES))
     overrides = {k: cfg[k] for k in ("train_logs", "val_logs", "test_logs", "frames_per_log") if cfg[k] is not None}
     switches = {k: cfg[k] for k in ("looks", "occluders") if cfg[k] is not None}
