@@ -9,8 +9,8 @@ and roadside occluders on or off (both off in default, on in tiny and large). cu
 car cutting in front of the ego), lane_changes=true|false (MOBIL lane changes of the traffic) and jaywalkers=P (the
 share of logs with a pedestrian crossing ahead away from crosswalks) set the harder traffic (all off in default and
 large; cut_ins=0.6 lane_changes=true jaywalkers=1 in tiny; docs/synthetic_world.md measures them). out defaults
-to the project's data dir ($DEMO_E2E_DATA or <repo>/data/synthetic). Same seed -> byte-identical dataset, whatever the number of workers.
-Prints the statistics that are also stored in <out>/synthetic_dataset.json.
+to the project's data dir ($DEMO_E2E_DATA or <repo>/data/synthetic). Same seed -> byte-identical dataset,
+whatever the number of workers. Prints the statistics that are also stored in <out>/synthetic_dataset.json.
 """
 
 from __future__ import annotations
