@@ -41,9 +41,12 @@ def int_rule(minimum: int | None = None, maximum: int | None = None, optional: b
 
 
 def float_rule(minimum: float | None = None, maximum: float | None = None, exclusive_minimum: bool = False,
-               below_maximum: bool = False) -> Rule:
-    """A finite float in the bounds; `below_maximum` excludes the maximum itself (e.g. a dropout rate < 1)."""
-    def rule(value: Any, name: str) -> float:
+               below_maximum: bool = False, optional: bool = False) -> Rule:
+    """A finite float in the bounds; `below_maximum` excludes the maximum itself (e.g. a dropout rate < 1);
+    `optional` also takes None (a tool key left unset)."""
+    def rule(value: Any, name: str) -> float | None:
+        if optional and value is None:
+            return None
         number = check_float(value, name, minimum=minimum, maximum=maximum, exclusive_minimum=exclusive_minimum)
         if below_maximum and number >= maximum:
             raise ConfigError(f"{name} must be a finite number below {maximum}, got {value!r}")
@@ -186,9 +189,9 @@ TOOL_RULES: dict[str, Rule] = {
     "frames_per_log": int_rule(MIN_FRAMES_PER_LOG, optional=True, why=FRAMES_WHY),
     "looks": lambda value, name: check_bool(value, name, optional=True),
     "occluders": lambda value, name: check_bool(value, name, optional=True),
-    "cut_ins": lambda value, name: None if value is None else PROBABILITY(value, name),
+    "cut_ins": float_rule(0.0, 1.0, optional=True),
     "lane_changes": lambda value, name: check_bool(value, name, optional=True),
-    "jaywalkers": lambda value, name: None if value is None else PROBABILITY(value, name),
+    "jaywalkers": float_rule(0.0, 1.0, optional=True),
 }
 # make_synthetic's traffic switches -> TrafficConfig fields
 TRAFFIC_SWITCHES = {"cut_ins": "cut_in_prob", "lane_changes": "lane_changes", "jaywalkers": "jaywalker_prob"}
