@@ -63,3 +63,8 @@ bev_features_channels: 64
 bev_down_sample_factor: 4
 bev_upsample_factor: 2
 bev_semantic_layout: navsim    # navsim: the head reads the whole +-32 m map (NAVSIM's checkpoints need it); aligned: only x >= 0
+
+# beyond NAVSIM (off here; NAVSIM's checkpoints load only without them): stacked LiDAR sweeps, occupancy forecast
+lidar_seq_len: 1
+occupancy_forecast: false
+occupancy_weight: 10.0

@@ -1,11 +1,12 @@
 """Feature/target cache on disk and the Datasets that read it (NAVSIM's dataset.py, in a safe file format).
 
-Layout: `<cache_path>/<log_name>/<token>/<builder unique name>.safetensors`, one file per builder, as NAVSIM
-(which writes gzip pickles; we write safetensors, which cannot run code on load). Each file records a hash of its
-builder's settings (`cache_key()`), so a changed builder config makes exactly that builder's files stale: they are
-rebuilt by `build_feature_cache` and refused by the readers. Tensors are stored narrowed when that is lossless
-(camera pixels k/255 as uint8, labels as uint8) so the cache is ~4x smaller and reads faster; readers restore the
-exact original dtype and values.
+Layout: `<cache_path>/<log_name>/<token>/<builder unique name>.<settings hash>.safetensors`, one file per builder
+as NAVSIM (which writes gzip pickles; we write safetensors, which cannot run code on load), named by a hash of the
+builder's settings (`cache_key()`) that the file also records: a changed builder config writes its own files next
+to the old ones, so two experiments with different settings can share one cache, even at the same time, without
+rebuilding each other's entries; a file whose recorded hash disagrees with its name is refused by the readers.
+Tensors are stored narrowed when that is lossless (camera pixels k/255 as uint8, labels as uint8) so the cache is
+~4x smaller and reads faster; readers restore the exact original dtype and values.
 """
 
 from __future__ import annotations
@@ -123,9 +124,14 @@ def entry_dir(cache_path: Path, log_name: str, token: str) -> Path:
     return Path(cache_path) / log_name / token
 
 
+def entry_file(directory: Path, name: str, digest: str) -> Path:
+    """The file of one builder (unique name, settings hash) in a token's entry directory."""
+    return Path(directory) / f"{name}.{digest}{SUFFIX}"
+
+
 def is_cached(directory: Path, builders: Sequence, digests: Sequence[str]) -> bool:
     """All builder files of a token present and built with the current settings."""
-    return all(entry_hash(directory / f"{b.get_unique_name()}{SUFFIX}") == d for b, d in zip(builders, digests))
+    return all(entry_hash(entry_file(directory, b.get_unique_name(), d)) == d for b, d in zip(builders, digests))
 
 
 def compute_entry(scene_loader, token: str, feature_builders, target_builders) -> dict[str, dict[str, torch.Tensor]]:
@@ -153,7 +159,7 @@ def _cache_tokens(scene_loader, tokens_with_logs, feature_builders, target_build
             continue
         computed = compute_entry(scene_loader, token, feature_builders, target_builders)
         for builder, digest in zip(builders, digests):
-            write_entry(directory / f"{builder.get_unique_name()}{SUFFIX}", computed[builder.get_unique_name()],
+            write_entry(entry_file(directory, builder.get_unique_name(), digest), computed[builder.get_unique_name()],
                         digest)
         written += 1
     return written
@@ -225,7 +231,7 @@ class _CacheReader(torch.utils.data.Dataset):
     def _read(self, directory: Path, builders) -> dict[str, torch.Tensor]:
         out: dict[str, torch.Tensor] = {}
         for name, digest in builders:
-            out.update(read_entry(directory / f"{name}{SUFFIX}", digest))
+            out.update(read_entry(entry_file(directory, name, digest), digest))
         return out
 
     def __getitem__(self, index: int) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:

@@ -39,6 +39,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from torch.utils.tensorboard import SummaryWriter
 
+from e2e.agents import AGENT_REGISTRY, resolved_agent_config
 from e2e.checkpoints import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, load_checkpoint, load_model_state, load_weights,
                              save_checkpoint)
 from e2e.curves import write_curves
@@ -113,10 +114,15 @@ def config_differences(old: Any, new: Any, prefix: str = "") -> list[str]:
     return [] if old == new else [prefix.rstrip(".")]
 
 
-def _train_defaults_filled(config: Mapping[str, Any], section: str) -> dict[str, Any]:
-    """`config` with its training section completed by TRAIN_DEFAULTS, so that on resume a key absent from a run's
-    saved config (e.g. one added to the loop since the run started) compares as its default."""
-    return {**config, section: {**TRAIN_DEFAULTS, **(config.get(section) or {})}}
+def _defaults_filled(config: Mapping[str, Any], section: str) -> dict[str, Any]:
+    """`config` with its training section completed by TRAIN_DEFAULTS and its registered agent's section
+    re-resolved by that agent, so that on resume a key absent from a run's saved config (one added to the loop or
+    to the model since the run started) compares as its default."""
+    filled = {**config, section: {**TRAIN_DEFAULTS, **(config.get(section) or {})}}
+    agent = config.get("agent")
+    if isinstance(agent, Mapping) and agent.get("agent") in AGENT_REGISTRY:
+        filled["agent"] = resolved_agent_config(dict(agent))
+    return filled
 
 
 # ---------------------------------------------------------------------------------------------------- the loop
@@ -340,7 +346,7 @@ def fit(
         raise FileNotFoundError(f"train.resume=true but there is no checkpoint at {last_path}")
     if cfg["resume"] in (True, "auto") and last_path.is_file():
         state = load_checkpoint(last_path, map_location=device)
-        saved, current = (_train_defaults_filled(c, section) for c in (state["metadata"]["config"], config))
+        saved, current = (_defaults_filled(c, section) for c in (state["metadata"]["config"], config))
         changed = [k for k in config_differences(saved, current)
                    if not (k.startswith(f"{section}.") and k.split(".", 1)[1] in RESUME_MUTABLE_KEYS)]
         if changed:

@@ -43,8 +43,9 @@ def test_cache_round_trip_reuse_and_invalidation(dataset, tmp_path):
     log_name = next(iter(loader.get_tokens_list_per_log()))
     token = loader.tokens[0]
     entry = cache / log_name / token
-    assert sorted(p.name for p in entry.iterdir()) == ["transfuser_feature.safetensors",
-                                                       "transfuser_target.safetensors"]
+    feature_hash, target_hash = builder_hash(features[0]), builder_hash(targets[0])
+    assert sorted(p.name for p in entry.iterdir()) == [f"transfuser_feature.{feature_hash}.safetensors",
+                                                       f"transfuser_target.{target_hash}.safetensors"]
 
     # exact round trip, dtypes restored (camera pixels and BEV labels are stored narrowed)
     scene = loader.get_scene_from_token(token)
@@ -53,22 +54,26 @@ def test_cache_round_trip_reuse_and_invalidation(dataset, tmp_path):
     for key, value in {**sample_features, **sample_targets}.items():
         assert value.dtype == direct[key].dtype and torch.equal(value, direct[key]), key
     # camera (k/255) and LiDAR (k/5) values are both stored as one byte each, not as float32
-    assert (entry / "transfuser_feature.safetensors").stat().st_size < 3 * 32 * 128 + 256 * 256 + 4096
+    old_feature_file = entry / f"transfuser_feature.{feature_hash}.safetensors"
+    assert old_feature_file.stat().st_size < 3 * 32 * 128 + 256 * 256 + 4096
 
-    # a second build reuses everything; a config change invalidates only the builder it concerns
+    # a second build reuses everything; other settings of one builder get their own files next to the old ones,
+    # so both configurations read the same cache (two experiments may share it, even at the same time)
     assert build_feature_cache(loader, features, targets, cache, progress=False)["written"] == 0
     wider = _agent(camera_width=256)
-    assert builder_hash(wider.get_feature_builders()[0]) != builder_hash(features[0])
-    assert builder_hash(wider.get_target_builders()[0]) == builder_hash(targets[0])
+    wider_hash = builder_hash(wider.get_feature_builders()[0])
+    assert wider_hash != feature_hash and builder_hash(wider.get_target_builders()[0]) == target_hash
     with pytest.raises(FeatureCacheError, match="incomplete or stale"):
         CacheOnlyDataset(cache, *_builders(wider))
-    target_file = entry / "transfuser_target.safetensors"
-    before = target_file.stat().st_mtime_ns
     assert build_feature_cache(loader, *_builders(wider), cache, progress=False)["written"] == 3
     assert CacheOnlyDataset(cache, *_builders(wider))[0][0]["camera_feature"].shape == (3, 32, 256)
-    with pytest.raises(FeatureCacheError, match="stale cache entry"):
-        read_entry(entry / "transfuser_feature.safetensors", builder_hash(features[0]))
-    assert entry_hash(target_file) == builder_hash(targets[0]) and target_file.stat().st_mtime_ns >= before
+    assert CacheOnlyDataset(cache, features, targets)[0][0]["camera_feature"].shape == (3, 32, 128)
+    assert len(list(entry.iterdir())) == 3 and entry_hash(old_feature_file) == feature_hash
+    assert build_feature_cache(loader, features, targets, cache, progress=False)["written"] == 0
+    # a file whose recorded settings disagree with its name is refused, naming both hashes
+    shutil.copyfile(old_feature_file, entry / f"transfuser_feature.{wider_hash}.safetensors")
+    with pytest.raises(FeatureCacheError, match=f"stale cache entry .*{feature_hash}, current {wider_hash}"):
+        read_entry(entry / f"transfuser_feature.{wider_hash}.safetensors", wider_hash)
 
 
 def test_parallel_build_equals_serial_and_cache_only_needs_no_logs(dataset, tmp_path):
@@ -82,7 +87,8 @@ def test_parallel_build_equals_serial_and_cache_only_needs_no_logs(dataset, tmp_
     assert stats["written"] == 3
     digests = {b.get_unique_name(): builder_hash(b) for b in features + targets}
     for path in serial.rglob("*.safetensors"):  # (bytes may differ: safetensors' header map order is random)
-        mine, theirs = (read_entry(p, digests[path.stem]) for p in (path, parallel / path.relative_to(serial)))
+        digest = digests[path.name.split(".")[0]]
+        mine, theirs = (read_entry(p, digest) for p in (path, parallel / path.relative_to(serial)))
         assert mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
 
     # copy the cache away from the logs: it must be readable with no dataset at all
@@ -102,7 +108,7 @@ def test_parallel_build_equals_serial_and_cache_only_needs_no_logs(dataset, tmp_
     assert batch_targets["agent_labels"].dtype == torch.bool
 
     # a corrupt file is an error naming it
-    victim = next(moved.rglob("transfuser_target.safetensors"))
+    victim = next(moved.rglob("transfuser_target.*.safetensors"))
     victim.write_bytes(b"not a safetensors file")
     with pytest.raises(FeatureCacheError, match="incomplete or stale"):
         CacheOnlyDataset(moved, features, targets)

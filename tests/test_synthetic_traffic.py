@@ -176,3 +176,34 @@ def test_simulated_default_log_has_no_lane_targets_and_unchanged_expert(monkeypa
     plain = simulate_log(town, np.random.default_rng([0, 1, 0]), 16, lambda kind, i: f"{kind}{i}", cfg)
     assert [f.ego_pose.tolist() for f in trace.frames] == [f.ego_pose.tolist() for f in plain.frames]
     assert [f.flags for f in trace.frames] == [f.flags for f in plain.frames]
+
+
+def test_a_walker_crossing_beside_the_target_lane_does_not_block_a_lane_change(two_lanes):
+    """Only agents that may be changing lanes count as moving into one: a pedestrian walking across the road just
+    outside the lane's margin, towards it, is no occupant unless the caller cannot tell who changes lanes."""
+    lane, _ = two_lanes
+    xy = pl.pose_at(lane.centerline, lane.s, np.array([30.0]))[0, :2]
+    x, y, yaw = pl.pose_at(lane.centerline, lane.s, np.array([40.0]))[0]
+    normal = np.array([-np.sin(yaw), np.cos(yaw)])  # the lane's left
+    walker = np.array([x, y]) + normal * (lane.width / 2 + 1.5)  # 1.5 m beyond its edge, outside the 0.9 m margin
+    heading = np.array([yaw - np.pi / 2])  # walking straight at the lane (to the right) at 1.3 m/s
+    _, anyone = lc.lane_occupants(lane, xy, walker[None], heading, np.array([1.3]))
+    _, nobody_changing = lc.lane_occupants(lane, xy, walker[None], heading, np.array([1.3]), changing=np.array([False]))
+    _, changing = lc.lane_occupants(lane, xy, walker[None], heading, np.array([1.3]), changing=np.array([True]))
+    assert anyone.tolist() == changing.tolist() == [True] and nobody_changing.tolist() == [False]
+
+
+def test_default_log_with_crossing_walkers_drives_as_before_lane_changes_existed():
+    """Test log 4 of the default preset (seed 0): the expert's own warm-up lane change once waited for a crossing
+    pedestrian that the 'moving into the lane' rule took for a vehicle changing lanes; its ego poses are those of
+    the generator before that rule (the ego pose of the log's first keyframes, metres and radians)."""
+    from navsim_io.synthetic import get_preset
+    from navsim_io.synthetic.writer import ROLES, log_jobs, token16
+
+    preset = get_preset("default")
+    job = next(j for j in log_jobs("unused", preset, 0) if j.log_name == "synthetic-0_test_0004_las")
+    rng = np.random.default_rng([job.seed, ROLES[job.role][1], job.index])
+    trace = simulate_log(build_town(job.location, job.seed), rng, 3,
+                         lambda kind, i: token16(job.seed, job.log_name, kind, i), preset.traffic)
+    expected = [[110.0128, 144.5208, -0.1113], [112.0908, 144.3302, -0.0421], [113.811, 144.3596, 0.0907]]
+    np.testing.assert_allclose([f.ego_pose for f in trace.frames], expected, atol=1e-4)

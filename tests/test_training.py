@@ -12,7 +12,7 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from e2e.agents import agent_from_checkpoint, register_agent
+from e2e.agents import agent_from_checkpoint, build_agent, register_agent, resolved_agent_config
 from e2e.checkpoints import CheckpointError, load_checkpoint, load_weights, save_checkpoint
 from e2e.experiment import Experiment, run_metadata
 from e2e.runtime import amp_dtype, resolve_device
@@ -133,6 +133,30 @@ def test_resume_refuses_changed_config_and_fresh_run_refuses_overwrite(tmp_path)
     # epochs may grow on resume (continue training); 'auto' resumes when a checkpoint exists
     result = fit(_fresh_agent(), LinearTrajectories(16), None, exp, _config(epochs=2, resume="auto"))
     assert result.resumed_from_epoch == 1 and [r["epoch"] for r in result.epochs] == [0, 1]
+
+
+class EgoStatusTrajectories(LinearTrajectories):
+    """The same data under the ego-status MLP's feature name."""
+
+    def __getitem__(self, i):
+        features, targets = super().__getitem__(i)
+        return {"ego_status": features["status_feature"]}, targets
+
+
+def test_a_model_key_added_since_the_run_started_resumes_at_its_default(tmp_path):
+    exp = Experiment(tmp_path / "run")
+    agent_cfg = resolved_agent_config({"agent": "ego_mlp", "hidden_layer_dim": 16, "lr": 1e-3})
+    build = lambda: (torch.manual_seed(0), build_agent("ego_mlp", agent_cfg))[1]  # noqa: E731
+    fit(build(), EgoStatusTrajectories(16), None, exp, {**_config(epochs=1), "agent": agent_cfg})
+    state = load_checkpoint(exp.last_checkpoint)
+    del state["metadata"]["config"]["agent"]["num_poses"]  # as saved before the key existed (at its default, 8)
+    save_checkpoint(exp.last_checkpoint, state)
+    result = fit(build(), EgoStatusTrajectories(16), None, exp, {**_config(epochs=2, resume=True), "agent": agent_cfg})
+    assert result.resumed_from_epoch == 1
+    del state["metadata"]["config"]["agent"]["lr"]  # absent now reads as the default 1e-4, not the run's 1e-3
+    save_checkpoint(exp.last_checkpoint, state)
+    with pytest.raises(ConfigError, match=r"agent\.lr"):
+        fit(build(), EgoStatusTrajectories(16), None, exp, {**_config(epochs=3, resume=True), "agent": agent_cfg})
 
 
 def test_checkpoint_round_trip_weights_only_and_metadata(tmp_path):

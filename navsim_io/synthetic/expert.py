@@ -146,7 +146,11 @@ class Expert:
         near = np.linalg.norm(agents.xy - ego_xy, axis=1) < 45.0
         if not np.any(near):
             return True
-        ahead, occupying = lane_occupants(lane, ego_xy, agents.xy[near], agents.heading[near], agents.speed[near])
+        # who is changing lanes: the vehicles whose lane target is not their own pose (none while nobody changes)
+        changing = (np.zeros(len(agents.ids), dtype=bool) if agents.lane_target is None
+                    else np.any(agents.lane_target[:, :2] != agents.xy, axis=1))
+        ahead, occupying = lane_occupants(lane, ego_xy, agents.xy[near], agents.heading[near], agents.speed[near],
+                                          changing=changing[near])
         behind_room = 12.0 + self.v * 1.0
         ahead_room = 10.0 + self.v * 1.0
         conflict = occupying & (ahead > -behind_room) & (ahead < ahead_room)

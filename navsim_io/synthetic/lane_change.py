@@ -62,20 +62,25 @@ class LaneChange:
 
 
 def lane_occupants(lane, xy: np.ndarray, agent_xy: np.ndarray, heading: np.ndarray, speed: np.ndarray,
-                   margin: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+                   margin: float = 0.9, changing: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Along-lane offsets from `xy` of the agents (positions, headings, speeds), and which of them occupy `lane`.
 
-    An agent occupies the lane when it is within half a lane width plus `margin` of its centre, or within 1.6
-    lane widths and moving sideways towards it (already changing into it from the far side), so two vehicles do
-    not change into the same gap from both sides.
+    An agent occupies the lane when it is within half a lane width plus `margin` of its centre, or, if it may be
+    changing lanes (`changing`, (M,) bool; None: any agent may), within 1.6 lane widths and moving sideways
+    towards it (already changing into it from the far side), so two vehicles do not change into the same gap from
+    both sides. A pedestrian crossing the road moves sideways too but changes no lane: callers that know who is
+    changing lanes pass it, so that crossing walkers beside the lane do not count.
     """
     s_ref, _ = pl.project(lane.centerline, lane.s, xy[None])
     s_ag, lat = pl.project(lane.centerline, lane.s, agent_xy)
-    k = np.clip(np.searchsorted(lane.s, s_ag) - 1, 0, len(lane.s) - 2)
-    seg = lane.centerline[k + 1] - lane.centerline[k]
-    dh = heading - np.arctan2(seg[:, 1], seg[:, 0])
-    towards = -np.sign(lat) * speed * np.sin(dh) > 0.2
-    occupying = (np.abs(lat) < lane.width / 2 + margin) | ((np.abs(lat) < 1.6 * lane.width) & towards)
+    occupying = np.abs(lat) < lane.width / 2 + margin
+    may_move_in = np.ones(len(lat), dtype=bool) if changing is None else np.asarray(changing, dtype=bool)
+    if np.any(may_move_in):
+        k = np.clip(np.searchsorted(lane.s, s_ag) - 1, 0, len(lane.s) - 2)
+        seg = lane.centerline[k + 1] - lane.centerline[k]
+        dh = heading - np.arctan2(seg[:, 1], seg[:, 0])
+        towards = -np.sign(lat) * speed * np.sin(dh) > 0.2
+        occupying |= may_move_in & (np.abs(lat) < 1.6 * lane.width) & towards
     return s_ag - s_ref[0], occupying
 
 

@@ -16,8 +16,9 @@ from e2e.agents.base import AbstractAgent, load_if_given
 from e2e.agents.demo.losses import LOSS_DEFAULTS, mode_distances, planner_loss, resolve_loss_config
 from e2e.agents.demo.planner import DeMoPlanner, resolve_planner_config
 from e2e.agents.registry import register_agent
+from e2e.agents.transfuser.agent import transfuser_sensor_config
 from e2e.agents.transfuser.features import TransfuserFeatureBuilder, TransfuserTargetBuilder
-from e2e.agents.transfuser.loss import agent_detection_loss, bev_semantic_loss
+from e2e.agents.transfuser.loss import agent_detection_loss, bev_semantic_loss, occupancy_forecast_loss
 from e2e.agents.transfuser.model import TransfuserEncoder, transfuser_config
 from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder
 from navsim_io.config import merge
@@ -29,7 +30,7 @@ OPTIMIZER_DEFAULTS = {"lr": 1e-4, "weight_decay": 1e-4}
 # config elsewhere (tools/eval_navsim.py agent_config=...), and not used.
 AGENT_DEFAULTS = {"agent": None, "checkpoint_path": None, "encoder": None, "planner": None, "loss": None,
                   **OPTIMIZER_DEFAULTS, "train": None}
-PERCEPTION_LOSS_DEFAULTS = {"bev_weight": 1.0, "agent_weight": 1.0}
+PERCEPTION_LOSS_DEFAULTS = {"bev_weight": 1.0, "agent_weight": 1.0, "occupancy_weight": 1.0}
 
 
 def planning_errors(trajectory: torch.Tensor, target: torch.Tensor,
@@ -72,6 +73,9 @@ class DeMoE2EAgent(AbstractAgent):
                                                    ("lidar_min_x", "lidar_max_x", "lidar_min_y", "lidar_max_y")):
             raise ValueError("demo_e2e config: planner.perception_lidar reads the LiDAR raster as a square of "
                              f"+-{radius} m; the encoder's lidar_min/max_x/y must all be +-{radius}")
+        if planner_cfg["perception_occupancy"] and not encoder_cfg["occupancy_forecast"]:
+            raise ValueError("demo_e2e config: planner.perception_occupancy reads the encoder's occupancy forecast; "
+                             "set encoder.occupancy_forecast: true")
         self._config = {"agent": "demo_e2e", "checkpoint_path": self._checkpoint_path, "encoder": encoder_cfg,
                         "planner": planner_cfg, "loss": loss_cfg,
                         **{k: config[k] for k in OPTIMIZER_DEFAULTS}}
@@ -94,10 +98,7 @@ class DeMoE2EAgent(AbstractAgent):
         load_if_given(self, self._checkpoint_path)
 
     def get_sensor_config(self) -> SensorConfig:
-        current = [3]  # as TransFuser: the three front cameras (+ LiDAR unless latent) of history frame 3
-        lidar = False if self._config["encoder"]["latent"] else current
-        return SensorConfig(cam_f0=current, cam_l0=current, cam_l1=False, cam_l2=False, cam_r0=current,
-                            cam_r1=False, cam_r2=False, cam_b0=False, lidar_pc=lidar)
+        return transfuser_sensor_config(self._config["encoder"])  # the encoder's inputs, as TransFuser
 
     def get_feature_builders(self) -> list[AbstractFeatureBuilder]:
         return [TransfuserFeatureBuilder(self._config["encoder"])]
@@ -107,7 +108,8 @@ class DeMoE2EAgent(AbstractAgent):
 
     def forward(self, features: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         encoded = self._transfuser_model(features)
-        out = {k: encoded[k] for k in ("agent_states", "agent_labels", "bev_semantic_map")}
+        out = {k: encoded[k] for k in ("agent_states", "agent_labels", "bev_semantic_map", "bev_occupancy")
+               if k in encoded}
         out.update(self._planner(encoded, features["status_feature"], features.get("lidar_feature")))
         return out
 
@@ -127,8 +129,13 @@ class DeMoE2EAgent(AbstractAgent):
                             anchors=self._planner.anchors if planner_cfg["mode_anchors"] else None,
                             pdm_targets=pdm_targets)
         total = cfg["bev_weight"] * bev + cfg["agent_weight"] * (agent_class + agent_box) + plan.pop("loss")
-        return {"loss": total, "bev_semantic": bev.detach(), "agent_class": agent_class.detach(),
-                "agent_box": agent_box.detach(), **plan,
+        perception = {"bev_semantic": bev.detach(), "agent_class": agent_class.detach(),
+                      "agent_box": agent_box.detach()}
+        if self._config["encoder"]["occupancy_forecast"]:
+            occupancy = occupancy_forecast_loss(targets, predictions)
+            total = total + cfg["occupancy_weight"] * occupancy
+            perception["occupancy"] = occupancy.detach()
+        return {"loss": total, **perception, **plan,
                 **planning_errors(predictions["trajectory"].detach(), targets["trajectory"],
                                   predictions["mode_trajectories"].detach())}
 

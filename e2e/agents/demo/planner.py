@@ -75,6 +75,9 @@ PLANNER_DEFAULTS: dict = {
     # encoder's input raster, not a prediction): a short CPU training does not teach the agent head to detect
     # (recall ~3 % within 2 m after 10 epochs), so the collision heads get the obstacles from the sensor itself.
     "perception_lidar": False,
+    # With perception_features: also the encoder's forecast occupancy (encoder.occupancy_forecast) of each
+    # waypoint's own future time near that waypoint: whether the place will be taken when the ego gets there.
+    "perception_occupancy": False,
     # Ablation switches of the paper's components (docs/model.md, 'Ablations').
     "state_queries": True,  # False: no state-consistency branch; hybrid queries = mode queries + time embedding
     "mode_queries": True,  # False: no mode-localization branch; hybrid queries = state queries + mode embeddings
@@ -106,8 +109,9 @@ def resolve_planner_config(config: dict | None) -> dict:
     if resolved["pdm_scoring"] != "off" and resolved["pdm_targets"] == "anchors" and not resolved["mode_anchors"]:
         raise ValueError("planner config 'pdm_targets: anchors' needs 'mode_anchors': true (the heads learn the "
                          "scores of the anchors)")
-    if resolved["perception_lidar"] and not resolved["perception_features"]:
-        raise ValueError("planner config 'perception_lidar: true' needs 'perception_features: true'")
+    for key in ("perception_lidar", "perception_occupancy"):
+        if resolved[key] and not resolved["perception_features"]:
+            raise ValueError(f"planner config '{key}: true' needs 'perception_features: true'")
     if not (resolved["state_queries"] or resolved["mode_queries"]):
         raise ValueError("planner config: 'state_queries' and 'mode_queries' cannot both be false")
     return resolved
@@ -124,15 +128,13 @@ OBSTACLE_RADIUS = 1.5  # metres: LiDAR occupancy counts within this square half-
 
 
 def perception_along(xy: torch.Tensor, perception: dict) -> torch.Tensor:
-    """(B, K, T, 8) perception at the waypoints xy (B, K, T, 2), ego frame: the semantic probabilities
+    """(B, K, T, 8 [+ 1 + 1]) perception at the waypoints xy (B, K, T, 2), ego frame: the semantic probabilities
     ``semantic`` (B, 7, H, W), rows along x from 0, columns along y centred, ``pixel_size`` m, bilinear, zero
     outside the map; and min over agents of (distance to the agent's centre + 20 m x (1 - its detection
-    probability)), clipped at 20 m and scaled to 0..1 (``agents`` (B, N, >=2) xy, ``agent_probs`` (B, N))."""
+    probability)), clipped at 20 m and scaled to 0..1 (``agents`` (B, N, >=2) xy, ``agent_probs`` (B, N)); then
+    the LiDAR occupancy (``lidar``) and the forecast occupancy (``occupancy``) when given."""
     semantic, size = perception["semantic"], perception["pixel_size"]
-    h, w = semantic.shape[-2:]
-    u = 2.0 * (xy[..., 1] / size + w / 2) / w - 1.0  # grid_sample x indexes columns (ego y)
-    v = 2.0 * (xy[..., 0] / size) / h - 1.0
-    grid = torch.stack([u, v], dim=-1).flatten(1, 2)[:, :, None]  # (B, K*T, 1, 2)
+    grid = _semantic_grid(xy, semantic.shape[-2:], size).flatten(1, 2)[:, :, None]  # (B, K*T, 1, 2)
     sampled = F.grid_sample(semantic, grid.to(semantic.dtype), align_corners=False).squeeze(-1)  # (B, 7, K*T)
     sampled = sampled.transpose(1, 2).reshape(*xy.shape[:-1], semantic.shape[1])
     gap = torch.cdist(xy.flatten(1, 2), perception["agents"][..., :2].to(xy.dtype))  # (B, K*T, N)
@@ -141,7 +143,31 @@ def perception_along(xy: torch.Tensor, perception: dict) -> torch.Tensor:
     channels = [sampled, nearest.view(*xy.shape[:-1], 1)]
     if "lidar" in perception:
         channels.append(lidar_occupancy_along(xy, perception["lidar"], perception["lidar_range"]))
+    if "occupancy" in perception:
+        channels.append(forecast_occupancy_along(xy, perception["occupancy"], size))
     return torch.cat(channels, dim=-1)
+
+
+def _semantic_grid(xy: torch.Tensor, hw: tuple[int, int], size: float) -> torch.Tensor:
+    """grid_sample coordinates (..., 2) of ego-frame points xy (..., 2) on the BEV semantic grid: rows along x
+    from 0, columns along y centred, `size` metres per pixel."""
+    h, w = hw
+    u = 2.0 * (xy[..., 1] / size + w / 2) / w - 1.0  # grid_sample x indexes columns (ego y)
+    v = 2.0 * (xy[..., 0] / size) / h - 1.0
+    return torch.stack([u, v], dim=-1)
+
+
+def forecast_occupancy_along(xy: torch.Tensor, occupancy: torch.Tensor, size: float) -> torch.Tensor:
+    """(B, K, T, 1) the largest forecast occupancy within OBSTACLE_RADIUS of waypoint t of each mode, read from
+    the forecast of that waypoint's own time: ``occupancy`` (B, T, H, W) probabilities on the semantic grid."""
+    b, t = occupancy.shape[:2]
+    radius = round(OBSTACLE_RADIUS / size)
+    pooled = occupancy.to(xy.dtype).flatten(0, 1)[:, None]  # (B*T, 1, H, W)
+    if radius > 0:
+        pooled = F.max_pool2d(pooled, 2 * radius + 1, stride=1, padding=radius)
+    grid = _semantic_grid(xy, occupancy.shape[-2:], size).transpose(1, 2).flatten(0, 1)[:, :, None]  # (B*T, K, 1, 2)
+    sampled = F.grid_sample(pooled, grid, align_corners=False).view(b, t, -1)  # (B, T, K)
+    return sampled.transpose(1, 2)[..., None]
 
 
 def lidar_occupancy_along(xy: torch.Tensor, lidar: torch.Tensor, lidar_range: float) -> torch.Tensor:
@@ -206,7 +232,8 @@ class HybridCouplingLayer(nn.Module):
         if cfg["pdm_scoring"] != "off":
             self.pdm_head = _mlp(c, c, len(pdm_columns(cfg["pdm_scoring"])))
         if cfg["perception_features"]:
-            self.perception_embedding = _mlp(PERCEPTION_CHANNELS + int(cfg["perception_lidar"]), c, c)
+            extra = int(cfg["perception_lidar"]) + int(cfg["perception_occupancy"])
+            self.perception_embedding = _mlp(PERCEPTION_CHANNELS + extra, c, c)
 
     def _residual(self, x: torch.Tensor, fn, norm: nn.LayerNorm) -> torch.Tensor:
         if self.norm_first:
@@ -408,6 +435,11 @@ class DeMoPlanner(nn.Module):
                     raise KeyError("DeMoPlanner: 'perception_lidar' needs the LiDAR feature (a LiDAR encoder, not "
                                    "the latent TransFuser)")
                 perception.update(lidar=lidar_feature, lidar_range=self.config["bev_range"])
+            if self.config["perception_occupancy"]:
+                if "bev_occupancy" not in encoder_out:
+                    raise KeyError("DeMoPlanner: 'perception_occupancy' needs the encoder's occupancy forecast "
+                                   "(encoder.occupancy_forecast: true)")
+                perception["occupancy"] = encoder_out["bev_occupancy"].detach().sigmoid()
         layer_trajectories, layer_scores, layer_pdm = [], [], []
         for layer in self.hybrid:
             q_h, trajectories, scores, pdm_logits = layer(q_h, interaction, dense_bev, ref_xy, perception)

@@ -17,6 +17,15 @@ from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder
 from navsim_io.scene import SensorConfig, TrajectorySampling
 
 
+def transfuser_sensor_config(config: dict) -> SensorConfig:
+    """NAVSIM [main]: the three front cameras of history frame 3, and its LiDAR unless latent; with
+    ``lidar_seq_len`` L > 1 the LiDAR of the last L history frames."""
+    current = [3]
+    lidar = False if config["latent"] else list(range(4 - config["lidar_seq_len"], 4))
+    return SensorConfig(cam_f0=current, cam_l0=current, cam_l1=False, cam_l2=False, cam_r0=current,
+                        cam_r1=False, cam_r2=False, cam_b0=False, lidar_pc=lidar)
+
+
 @register_agent("transfuser")
 class TransfuserAgent(AbstractAgent):
     """NAVSIM's TransFuser; with `latent=True` the Latent TransFuser (LTF: no LiDAR, a learned BEV latent)."""
@@ -38,10 +47,7 @@ class TransfuserAgent(AbstractAgent):
         load_if_given(self, self._checkpoint_path)
 
     def get_sensor_config(self) -> SensorConfig:
-        current = [3]  # NAVSIM [main]: the three front cameras (+ LiDAR unless latent) of history frame 3
-        return SensorConfig(cam_f0=current, cam_l0=current, cam_l1=False, cam_l2=False, cam_r0=current,
-                            cam_r1=False, cam_r2=False, cam_b0=False,
-                            lidar_pc=False if self._config["latent"] else current)
+        return transfuser_sensor_config(self._config)
 
     def get_feature_builders(self) -> list[AbstractFeatureBuilder]:
         return [TransfuserFeatureBuilder(self._config)]

@@ -2,6 +2,10 @@
 LiDAR histogram, the ego status in TransFuser's order, the nearest vehicle boxes and the BEV semantic map
 (docs/data_format.md). Builders take the resolved agent config dict (see
 `e2e.agents.transfuser.model.transfuser_config`) and report the part of it they depend on in `cache_key()`.
+
+Two options go beyond NAVSIM (off by default, and then absent from the cache keys, so NAVSIM-layout caches stay
+valid): `lidar_seq_len` > 1 stacks earlier sweeps, moved into the current ego frame, so that motion is visible in
+the input; `occupancy_forecast` adds the target of where the agents will be at every future pose time.
 """
 
 from __future__ import annotations
@@ -14,7 +18,8 @@ import torch
 
 from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder, current_camera_image, status_vector, \
     stitch_cameras
-from navsim_io.geometry import absolute_to_relative_points, box_corners
+from navsim_io.geometry import absolute_to_relative_points, absolute_to_relative_se2, box_corners, \
+    relative_to_absolute_se2
 
 # BEV semantic classes: label -> (kind, sources); painted in ascending label order, later labels overwrite.
 BEV_SEMANTIC_CLASSES: dict[int, tuple[str, tuple[str, ...]]] = {
@@ -75,11 +80,34 @@ def lidar_histogram(lidar_pc: np.ndarray, config: dict) -> np.ndarray:
 
 
 def lidar_feature(agent_input, config: dict) -> torch.Tensor:
-    lidar_pc = getattr(agent_input.lidars[-1], "lidar_pc", None)
-    if lidar_pc is None:
-        raise ValueError("AgentInput.lidars[-1].lidar_pc is missing: the agent's sensor config must load lidar_pc "
-                         "for the current frame")
-    return torch.from_numpy(lidar_histogram(lidar_pc, config))
+    """(lidar_seq_len x C, nx, ny): the histograms of the last `lidar_seq_len` sweeps, oldest first (the current
+    sweep's channels last), each sweep moved from its own ego frame into the current one by its ego pose."""
+    seq_len = config["lidar_seq_len"]
+    if len(agent_input.lidars) < seq_len:
+        raise ValueError(f"lidar_seq_len = {seq_len} needs {seq_len} history frames, the agent input has "
+                         f"{len(agent_input.lidars)}")
+    channels = []
+    for lidar, status in zip(agent_input.lidars[-seq_len:], agent_input.ego_statuses[-seq_len:]):
+        lidar_pc = getattr(lidar, "lidar_pc", None)
+        if lidar_pc is None:
+            raise ValueError("AgentInput.lidars[...].lidar_pc is missing: the agent's sensor config must load "
+                             f"lidar_pc of the last {seq_len} history frame(s)")
+        channels.append(lidar_histogram(sweep_in_current_frame(lidar_pc, status.ego_pose), config))
+    return torch.from_numpy(np.concatenate(channels, axis=0))
+
+
+def sweep_in_current_frame(lidar_pc: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
+    """The (6, N) sweep with its x, y moved by the sweep's ego pose relative to the current frame (x, y, yaw);
+    the identity for the current sweep, whose pose is zero."""
+    pose = np.asarray(ego_pose, dtype=np.float64)
+    if not pose.any():
+        return lidar_pc
+    points = np.array(lidar_pc, dtype=np.float32, copy=True)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    x, y = points[0].astype(np.float64), points[1].astype(np.float64)
+    points[0] = pose[0] + c * x - s * y
+    points[1] = pose[1] + s * x + c * y
+    return points
 
 
 # ------------------------------------------------------------------------------------------------------ agent boxes
@@ -180,6 +208,30 @@ def bev_semantic_map(map_api, ego_pose_global, boxes: np.ndarray, names, config:
     return bev
 
 
+OCCUPANCY_CLASSES = ("vehicle", "pedestrian", "bicycle")  # the agents that move
+
+
+def occupancy_forecast(scene, config: dict) -> np.ndarray:
+    """bool (num_poses, bev_pixel_height, bev_pixel_width): the footprints of the moving agents (OCCUPANCY_CLASSES)
+    at each future pose time, drawn in the current ego frame on the BEV semantic map's grid."""
+    current = scene.scene_metadata.num_history_frames - 1
+    frames = scene.frames[current + 1: current + 1 + config["num_poses"]]
+    if len(frames) < config["num_poses"]:
+        raise ValueError(f"scene {scene.scene_metadata.initial_token}: occupancy_forecast needs {config['num_poses']} "
+                         f"future frames, the scene has {len(frames)}")
+    origin = np.asarray(scene.frames[current].ego_status.ego_pose, dtype=np.float64)
+    out = np.zeros((len(frames), config["bev_pixel_height"], config["bev_pixel_width"]), dtype=bool)
+    for i, frame in enumerate(frames):
+        if frame.annotations is None:
+            raise ValueError(f"scene {scene.scene_metadata.initial_token}: future frame {frame.token} has no "
+                             "annotations (anns), which occupancy_forecast needs")
+        boxes = np.array(frame.annotations.boxes, dtype=np.float64).reshape(-1, 7)
+        global_poses = relative_to_absolute_se2(frame.ego_status.ego_pose, boxes[:, [0, 1, 6]])
+        boxes[:, [0, 1, 6]] = absolute_to_relative_se2(origin, global_poses)
+        out[i] = box_mask(boxes, frame.annotations.names, OCCUPANCY_CLASSES, config)
+    return out
+
+
 # --------------------------------------------------------------------------------------------------------- builders
 def _annotations(scene):
     frame = scene.frames[scene.scene_metadata.num_history_frames - 1]
@@ -202,6 +254,8 @@ class TransfuserFeatureBuilder(AbstractFeatureBuilder):
         if not self._config["latent"]:
             keys += ["max_height_lidar", "pixels_per_meter", "hist_max_per_pixel", "lidar_min_x", "lidar_max_x",
                      "lidar_min_y", "lidar_max_y", "lidar_split_height", "use_ground_plane"]
+            if self._config["lidar_seq_len"] != 1:
+                keys.append("lidar_seq_len")
         return {k: self._config[k] for k in keys}
 
     def compute_features(self, agent_input) -> dict[str, torch.Tensor]:
@@ -214,7 +268,8 @@ class TransfuserFeatureBuilder(AbstractFeatureBuilder):
 
 
 class TransfuserTargetBuilder(AbstractTargetBuilder):
-    """trajectory (8, 3), agent_states (30, 5), agent_labels (30,) bool, bev_semantic_map (128, 256) int64."""
+    """trajectory (8, 3), agent_states (30, 5), agent_labels (30,) bool, bev_semantic_map (128, 256) int64; with
+    occupancy_forecast also bev_occupancy (8, 128, 256) bool."""
 
     def __init__(self, config: dict):
         self._config = config
@@ -225,6 +280,8 @@ class TransfuserTargetBuilder(AbstractTargetBuilder):
     def cache_key(self) -> dict[str, Any]:
         keys = ["num_poses", "num_bounding_boxes", "lidar_min_x", "lidar_max_x", "lidar_min_y", "lidar_max_y",
                 "bev_pixel_width", "bev_pixel_height", "bev_pixel_size"]
+        if self._config["occupancy_forecast"]:
+            keys.append("occupancy_forecast")
         return {k: self._config[k] for k in keys}
 
     def compute_targets(self, scene) -> dict[str, torch.Tensor]:
@@ -233,9 +290,12 @@ class TransfuserTargetBuilder(AbstractTargetBuilder):
         states, labels = nearest_vehicle_boxes(annotations.boxes, annotations.names, self._config)
         bev = bev_semantic_map(scene.map_api, frame.ego_status.ego_pose, annotations.boxes, annotations.names,
                                self._config)
-        return {
+        targets = {
             "trajectory": torch.as_tensor(np.asarray(trajectory), dtype=torch.float32),
             "agent_states": torch.from_numpy(states),
             "agent_labels": torch.from_numpy(labels),
             "bev_semantic_map": torch.from_numpy(bev),
         }
+        if self._config["occupancy_forecast"]:
+            targets["bev_occupancy"] = torch.from_numpy(occupancy_forecast(scene, self._config))
+        return targets

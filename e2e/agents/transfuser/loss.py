@@ -67,12 +67,19 @@ def bev_semantic_loss(targets: dict, predictions: dict) -> torch.Tensor:
     return F.cross_entropy(predictions["bev_semantic_map"], targets["bev_semantic_map"].long())
 
 
+def occupancy_forecast_loss(targets: dict, predictions: dict) -> torch.Tensor:
+    """Mean BCE of the predicted occupancy logits (B, T, H, W) against the future footprints (occupancy_forecast)."""
+    logits = predictions["bev_occupancy"]
+    return F.binary_cross_entropy_with_logits(logits, targets["bev_occupancy"].to(logits.dtype))
+
+
 def trajectory_l1_loss(targets: dict, predictions: dict) -> torch.Tensor:
     return F.l1_loss(predictions["trajectory"], targets["trajectory"].to(predictions["trajectory"].dtype))
 
 
 def transfuser_loss(targets: dict, predictions: dict, config: dict) -> dict[str, torch.Tensor]:
-    """{"loss": weighted total, "trajectory", "agent_class", "agent_box", "bev_semantic": unweighted terms}."""
+    """{"loss": weighted total, "trajectory", "agent_class", "agent_box", "bev_semantic" (and "occupancy" with
+    occupancy_forecast): unweighted terms}."""
     terms = {"trajectory": trajectory_l1_loss(targets, predictions)}
     terms["agent_class"], terms["agent_box"] = agent_detection_loss(targets, predictions, config)
     terms["bev_semantic"] = bev_semantic_loss(targets, predictions)
@@ -80,4 +87,7 @@ def transfuser_loss(targets: dict, predictions: dict, config: dict) -> dict[str,
                      + config["agent_class_weight"] * terms["agent_class"]
                      + config["agent_box_weight"] * terms["agent_box"]
                      + config["bev_semantic_weight"] * terms["bev_semantic"])
+    if config["occupancy_forecast"]:
+        terms["occupancy"] = occupancy_forecast_loss(targets, predictions)
+        terms["loss"] = terms["loss"] + config["occupancy_weight"] * terms["occupancy"]
     return terms

@@ -72,6 +72,15 @@ TRANSFUSER_DEFAULTS: dict[str, Any] = {
     # (x >= 0), so every feature pixel is supervised with the labels of the place it covers, as the deformable
     # attention that samples it at metric positions assumes.
     "bev_semantic_layout": "navsim",
+    # Beyond NAVSIM, both off by default (NAVSIM's checkpoints load only without them):
+    # lidar_seq_len: how many LiDAR sweeps (the current one and those of the history frames before it, moved into
+    # the current ego frame) the LiDAR branch stacks, so that it can see what moves (NAVSIM reads 1 sweep);
+    # occupancy_forecast: a head that predicts, on the BEV semantic grid, where the moving agents will be at each
+    # of the num_poses future times (BCE, weight occupancy_weight): collision-relevant perception that a short
+    # training learns far sooner than box detection from a few BEV tokens.
+    "lidar_seq_len": 1,
+    "occupancy_forecast": False,
+    "occupancy_weight": 10.0,
     "lr": 1e-4,
 }
 BEV_SEMANTIC_LAYOUTS = ("navsim", "aligned")
@@ -85,6 +94,9 @@ def transfuser_config(overrides: dict | None = None) -> dict:
                        ("LiDAR raster x", nx), ("LiDAR raster y", ny)):
         if size % 32:
             raise ValueError(f"TransFuser config: {name} = {size} must be a multiple of 32 (the ResNet stride)")
+    if not 1 <= config["lidar_seq_len"] <= 4:
+        raise ValueError(f"TransFuser config: lidar_seq_len = {config['lidar_seq_len']} must be 1..4 (the history "
+                         "frames of a NAVSIM scene)")
     layout = config["bev_semantic_layout"]
     if layout not in BEV_SEMANTIC_LAYOUTS:
         raise ValueError(f"TransFuser config: bev_semantic_layout = {layout!r}; known: {BEV_SEMANTIC_LAYOUTS}")
@@ -224,7 +236,7 @@ class TransfuserBackbone(nn.Module):
     def __init__(self, config: dict):
         super().__init__()
         self.config = config
-        in_chans = 2 if config["use_ground_plane"] else 1
+        in_chans = (2 if config["use_ground_plane"] else 1) * config["lidar_seq_len"]
         nx, ny = lidar_resolution(config)
         self.image_encoder = _resnet(config, config["image_architecture"], 3, bool(config["pretrained"]))
         self.lidar_encoder = _resnet(config, config["lidar_architecture"], in_chans, False)
@@ -284,6 +296,18 @@ class TransfuserBackbone(nn.Module):
         return self.top_down(lidar), lidar
 
 
+def bev_head(channels: int, outputs: int, config: dict) -> nn.Sequential:
+    """NAVSIM's BEV semantic head: 3x3 conv, ReLU, 1x1 conv to `outputs` logits, upsampled to the BEV target grid
+    (also the occupancy forecast's head, one logit per future pose time)."""
+    return nn.Sequential(
+        nn.Conv2d(channels, channels, kernel_size=(3, 3), padding=1, bias=True),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(channels, outputs, kernel_size=(1, 1), bias=True),
+        nn.Upsample(size=(config["bev_pixel_height"], config["bev_pixel_width"]), mode="bilinear",
+                    align_corners=False),
+    )
+
+
 class AgentHead(nn.Module):
     """Boxes (x, y bounded to +-32 m by tanh, heading to +-pi) and a validity logit per agent query."""
 
@@ -336,16 +360,12 @@ class TransfuserEncoder(nn.Module):
         self._bev_downscale = nn.Conv2d(lidar_out_chs, d, kernel_size=1)
         self._status_encoding = nn.Linear(8, d)
         bev_ch = config["bev_features_channels"]
-        self._bev_semantic_head = nn.Sequential(
-            nn.Conv2d(bev_ch, bev_ch, kernel_size=(3, 3), padding=1, bias=True),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(bev_ch, config["num_bev_classes"], kernel_size=(1, 1), bias=True),
-            nn.Upsample(size=(config["bev_pixel_height"], config["bev_pixel_width"]), mode="bilinear",
-                        align_corners=False),
-        )
+        self._bev_semantic_head = bev_head(bev_ch, config["num_bev_classes"], config)
         layer = nn.TransformerDecoderLayer(d_model=d, nhead=config["tf_num_head"], dim_feedforward=ffn,
                                            dropout=config["tf_dropout"], batch_first=True)
         self._tf_decoder = nn.TransformerDecoder(layer, config["tf_num_layers"])
+        if config["occupancy_forecast"]:
+            self._occupancy_head = bev_head(bev_ch, config["num_poses"], config)
         radius = max(abs(config[k]) for k in ("lidar_min_x", "lidar_max_x", "lidar_min_y", "lidar_max_y"))
         self._agent_head = AgentHead(d, ffn, radius)
         self._trajectory_head = TrajectoryHead(config["num_poses"], d, ffn)
@@ -360,14 +380,17 @@ class TransfuserEncoder(nn.Module):
         query = self._query_embedding.weight[None].repeat(camera.shape[0], 1, 1)
         query_out = self._tf_decoder(query, keyval)
         trajectory_query, agent_queries = query_out.split(self._query_splits, dim=1)
+        head_input = semantic_head_input(bev_feature_upscale, self.config)
         out = {
             "trajectory": self._trajectory_head(trajectory_query),
-            "bev_semantic_map": self._bev_semantic_head(semantic_head_input(bev_feature_upscale, self.config)),
+            "bev_semantic_map": self._bev_semantic_head(head_input),
             "bev_tokens": keyval[:, :-1],
             "status_token": keyval[:, -1],
             "bev_feature_map": bev_feature_upscale,
             "agent_queries": agent_queries,
             "trajectory_query": trajectory_query[:, 0],
         }
+        if self.config["occupancy_forecast"]:
+            out["bev_occupancy"] = self._occupancy_head(head_input)
         out.update(self._agent_head(agent_queries))
         return out
