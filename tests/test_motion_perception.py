@@ -134,8 +134,13 @@ def test_demo_with_motion_perception_trains_and_its_score_heads_read_the_forecas
     features, targets = _batch()
     features["lidar_feature"] = torch.rand(2, 2, 64, 64)
     targets["bev_occupancy"] = torch.rand(2, 8, 32, 64) > 0.9
+    read = {}
+    agent._transfuser_model._occupancy_head.register_forward_hook(lambda m, i, o: read.update(rows=i[0].shape[2]))
     out, terms = _train_step(agent, features, targets)
     assert out["bev_occupancy"].shape == (2, 8, 32, 64) and torch.isfinite(terms["loss"])
+    # the head reads the feature rows ahead of the ego (x >= 0) whatever the semantic head's layout (NAVSIM's here)
+    assert agent.config["encoder"]["bev_semantic_layout"] == "navsim"
+    assert 2 * read["rows"] == agent._transfuser_model(features)["bev_feature_map"].shape[2]
     head = agent._transfuser_model._occupancy_head[2].weight
     assert head.grad is not None and head.grad.abs().sum() > 0
     assert terms["occupancy"] > 0
@@ -161,6 +166,11 @@ def test_transfuser_trains_the_occupancy_forecast_with_its_weight():
     plain = transfuser_loss(targets, out, build_agent("transfuser", ENCODER).config)["loss"]
     occupancy = occupancy_forecast_loss(targets, out)
     assert occupancy > 0 and loss.item() == pytest.approx(plain.item() + 3.0 * occupancy.item(), rel=1e-5)
+
+
+def test_occupancy_forecast_needs_a_target_covering_the_area_ahead():
+    with pytest.raises(ValueError, match="occupancy_forecast .* needs the BEV target to cover"):
+        transfuser_config({**ENCODER, "occupancy_forecast": True, "bev_pixel_height": 16})
 
 
 def test_perception_occupancy_needs_the_encoders_forecast():

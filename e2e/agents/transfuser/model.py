@@ -76,8 +76,8 @@ TRANSFUSER_DEFAULTS: dict[str, Any] = {
     # lidar_seq_len: how many LiDAR sweeps (the current one and those of the history frames before it, moved into
     # the current ego frame) the LiDAR branch stacks, so that it can see what moves (NAVSIM reads 1 sweep);
     # occupancy_forecast: a head that predicts, on the BEV semantic grid, where the moving agents will be at each
-    # of the num_poses future times (BCE, weight occupancy_weight): collision-relevant perception that a short
-    # training learns far sooner than box detection from a few BEV tokens.
+    # of the num_poses future times (BCE, weight occupancy_weight), reading the feature rows ahead of the ego (as
+    # the 'aligned' layout): dense, collision-relevant supervision instead of box detection from a few BEV tokens.
     "lidar_seq_len": 1,
     "occupancy_forecast": False,
     "occupancy_weight": 10.0,
@@ -100,24 +100,26 @@ def transfuser_config(overrides: dict | None = None) -> dict:
     layout = config["bev_semantic_layout"]
     if layout not in BEV_SEMANTIC_LAYOUTS:
         raise ValueError(f"TransFuser config: bev_semantic_layout = {layout!r}; known: {BEV_SEMANTIC_LAYOUTS}")
-    if layout == "aligned":
+    for needs, what in ((layout == "aligned", "bev_semantic_layout = 'aligned'"),
+                        (config["occupancy_forecast"], "occupancy_forecast (its head always reads the rows ahead)")):
         ahead = (config["bev_pixel_height"] * config["bev_pixel_size"], config["lidar_max_x"])
         across = (config["bev_pixel_width"] * config["bev_pixel_size"], config["lidar_max_y"] - config["lidar_min_y"])
-        if ahead[0] != ahead[1] or across[0] != across[1] or config["lidar_min_x"] >= 0:
-            raise ValueError(f"TransFuser config: bev_semantic_layout = 'aligned' needs the BEV target to cover the "
-                             f"LiDAR area ahead of the ego: target {ahead[0]} x {across[0]} m vs LiDAR x 0..{ahead[1]}, "
-                             f"y {across[1]} m wide")
+        if needs and (ahead[0] != ahead[1] or across[0] != across[1] or config["lidar_min_x"] >= 0):
+            raise ValueError(f"TransFuser config: {what} needs the BEV target to cover the LiDAR area ahead of the "
+                             f"ego: target {ahead[0]} x {across[0]} m vs LiDAR x 0..{ahead[1]}, y {across[1]} m wide")
     return config
 
 
-def semantic_head_input(bev_feature_map: torch.Tensor, config: dict) -> torch.Tensor:
-    """What the BEV semantic head reads: the whole (B, C, H, W) map (NAVSIM) or its rows ahead of the ego, x >= 0
-    (rows run along ego x from lidar_min_x to lidar_max_x)."""
-    if config["bev_semantic_layout"] == "navsim":
-        return bev_feature_map
+def rows_ahead(bev_feature_map: torch.Tensor, config: dict) -> torch.Tensor:
+    """The rows of a (B, C, H, W) BEV map with x >= 0 (rows run along ego x from lidar_min_x to lidar_max_x)."""
     rows = bev_feature_map.shape[2]
     first = round(rows * -config["lidar_min_x"] / (config["lidar_max_x"] - config["lidar_min_x"]))
     return bev_feature_map[:, :, first:]
+
+
+def semantic_head_input(bev_feature_map: torch.Tensor, config: dict) -> torch.Tensor:
+    """What the BEV semantic head reads: the whole (B, C, H, W) map (NAVSIM) or its rows ahead of the ego."""
+    return bev_feature_map if config["bev_semantic_layout"] == "navsim" else rows_ahead(bev_feature_map, config)
 
 
 def _resnet(config: dict, architecture: str, in_chans: int, pretrained: bool) -> nn.Module:
@@ -380,10 +382,9 @@ class TransfuserEncoder(nn.Module):
         query = self._query_embedding.weight[None].repeat(camera.shape[0], 1, 1)
         query_out = self._tf_decoder(query, keyval)
         trajectory_query, agent_queries = query_out.split(self._query_splits, dim=1)
-        head_input = semantic_head_input(bev_feature_upscale, self.config)
         out = {
             "trajectory": self._trajectory_head(trajectory_query),
-            "bev_semantic_map": self._bev_semantic_head(head_input),
+            "bev_semantic_map": self._bev_semantic_head(semantic_head_input(bev_feature_upscale, self.config)),
             "bev_tokens": keyval[:, :-1],
             "status_token": keyval[:, -1],
             "bev_feature_map": bev_feature_upscale,
@@ -391,6 +392,7 @@ class TransfuserEncoder(nn.Module):
             "trajectory_query": trajectory_query[:, 0],
         }
         if self.config["occupancy_forecast"]:
-            out["bev_occupancy"] = self._occupancy_head(head_input)
+            # agents are small: each forecast pixel is read from the features of the place it covers
+            out["bev_occupancy"] = self._occupancy_head(rows_ahead(bev_feature_upscale, self.config))
         out.update(self._agent_head(agent_queries))
         return out
