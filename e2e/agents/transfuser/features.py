@@ -19,7 +19,7 @@ import torch
 from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder, current_camera_image, status_vector, \
     stitch_cameras
 from navsim_io.geometry import absolute_to_relative_points, absolute_to_relative_se2, box_corners, \
-    relative_to_absolute_se2
+    relative_to_absolute_points, relative_to_absolute_se2
 
 # BEV semantic classes: label -> (kind, sources); painted in ascending label order, later labels overwrite.
 BEV_SEMANTIC_CLASSES: dict[int, tuple[str, tuple[str, ...]]] = {
@@ -103,10 +103,7 @@ def sweep_in_current_frame(lidar_pc: np.ndarray, ego_pose: np.ndarray) -> np.nda
     if not pose.any():
         return lidar_pc
     points = np.array(lidar_pc, dtype=np.float32, copy=True)
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    x, y = points[0].astype(np.float64), points[1].astype(np.float64)
-    points[0] = pose[0] + c * x - s * y
-    points[1] = pose[1] + s * x + c * y
+    points[:2] = relative_to_absolute_points(pose, points[:2].T.astype(np.float64)).T
     return points
 
 
