@@ -178,19 +178,24 @@ def test_simulated_default_log_has_no_lane_targets_and_unchanged_expert(monkeypa
     assert [f.flags for f in trace.frames] == [f.flags for f in plain.frames]
 
 
-def test_a_walker_crossing_beside_the_target_lane_does_not_block_a_lane_change(two_lanes):
-    """Only agents that may be changing lanes count as moving into one: a pedestrian walking across the road just
-    outside the lane's margin, towards it, is no occupant unless the caller cannot tell who changes lanes."""
+def test_a_walker_crossing_beside_the_target_lane_does_not_block_a_lane_change(town, two_lanes):
+    """Only agents that are changing lanes count as moving into one: a pedestrian walking across the road just
+    outside the lane's margin, towards it, is no occupant; a vehicle changing lanes there is."""
     lane, _ = two_lanes
     xy = pl.pose_at(lane.centerline, lane.s, np.array([30.0]))[0, :2]
     x, y, yaw = pl.pose_at(lane.centerline, lane.s, np.array([40.0]))[0]
     normal = np.array([-np.sin(yaw), np.cos(yaw)])  # the lane's left
     walker = np.array([x, y]) + normal * (lane.width / 2 + 1.5)  # 1.5 m beyond its edge, outside the 0.9 m margin
-    heading = np.array([yaw - np.pi / 2])  # walking straight at the lane (to the right) at 1.3 m/s
-    _, anyone = lc.lane_occupants(lane, xy, walker[None], heading, np.array([1.3]))
-    _, nobody_changing = lc.lane_occupants(lane, xy, walker[None], heading, np.array([1.3]), changing=np.array([False]))
-    _, changing = lc.lane_occupants(lane, xy, walker[None], heading, np.array([1.3]), changing=np.array([True]))
-    assert anyone.tolist() == changing.tolist() == [True] and nobody_changing.tolist() == [False]
+    heading = np.array([yaw - np.pi / 2])  # moving straight at the lane (to the right) at 1.3 m/s
+    _, walking = lc.lane_occupants(lane, xy, walker[None], heading, np.array([1.3]), np.array([False]))
+    _, changing = lc.lane_occupants(lane, xy, walker[None], heading, np.array([1.3]), np.array([True]))
+    assert walking.tolist() == [False] and changing.tolist() == [True]
+    # who changes lanes, from a traffic snapshot: the vehicle with a lane change under way, not the one beside it
+    car, mover = _car(town, lane, 10.0, 8.0), _car(town, lane, 40.0, 8.0, track="mover")
+    mover.change_to(lane.right, mover.pose()[:2])
+    agents = Traffic([car, mover], [], []).snapshot(0.0)[1]
+    assert lc.changing_lanes(agents).tolist()[:2] == [False, True]
+    assert not lc.changing_lanes(Traffic([car], [], []).snapshot(0.0)[1]).any()
 
 
 def test_default_log_with_crossing_walkers_drives_as_before_lane_changes_existed():

@@ -32,7 +32,7 @@ from navsim_io import vehicle
 from navsim_io.synthetic import polyline as pl
 from navsim_io.synthetic.idm import acc_model_acceleration, idm_acceleration
 from navsim_io.synthetic.jaywalker import crossing_lead
-from navsim_io.synthetic.lane_change import lane_occupants, smooth_offset
+from navsim_io.synthetic.lane_change import changing_lanes, lane_occupants, smooth_offset
 from navsim_io.synthetic.lanepath import LanePath
 from navsim_io.synthetic.town import Town
 from navsim_io.synthetic.traffic import AgentState, lead_on_path, red_light_gap
@@ -146,11 +146,8 @@ class Expert:
         near = np.linalg.norm(agents.xy - ego_xy, axis=1) < 45.0
         if not np.any(near):
             return True
-        # who is changing lanes: the vehicles whose lane target is not their own pose (none while nobody changes)
-        changing = (np.zeros(len(agents.ids), dtype=bool) if agents.lane_target is None
-                    else np.any(agents.lane_target[:, :2] != agents.xy, axis=1))
         ahead, occupying = lane_occupants(lane, ego_xy, agents.xy[near], agents.heading[near], agents.speed[near],
-                                          changing=changing[near])
+                                          changing_lanes(agents)[near])
         behind_room = 12.0 + self.v * 1.0
         ahead_room = 10.0 + self.v * 1.0
         conflict = occupying & (ahead > -behind_room) & (ahead < ahead_room)

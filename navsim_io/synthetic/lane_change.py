@@ -61,26 +61,32 @@ class LaneChange:
         return s - self.s_start >= self.distance
 
 
+def changing_lanes(agents) -> np.ndarray:
+    """(M,) bool: the agents of an AgentState that are changing lanes (their lane target is not their own pose)."""
+    if agents.lane_target is None:
+        return np.zeros(len(agents.ids), dtype=bool)
+    return np.any(agents.lane_target[:, :2] != agents.xy, axis=1)
+
+
 def lane_occupants(lane, xy: np.ndarray, agent_xy: np.ndarray, heading: np.ndarray, speed: np.ndarray,
-                   margin: float = 0.9, changing: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   changing: np.ndarray, margin: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
     """Along-lane offsets from `xy` of the agents (positions, headings, speeds), and which of them occupy `lane`.
 
-    An agent occupies the lane when it is within half a lane width plus `margin` of its centre, or, if it may be
-    changing lanes (`changing`, (M,) bool; None: any agent may), within 1.6 lane widths and moving sideways
-    towards it (already changing into it from the far side), so two vehicles do not change into the same gap from
-    both sides. A pedestrian crossing the road moves sideways too but changes no lane: callers that know who is
-    changing lanes pass it, so that crossing walkers beside the lane do not count.
+    An agent occupies the lane when it is within half a lane width plus `margin` of its centre, or, if it is
+    changing lanes (`changing`, (M,) bool, see changing_lanes), within 1.6 lane widths and moving sideways towards
+    it (already changing into it from the far side), so two vehicles do not change into the same gap from both
+    sides. A pedestrian crossing the road moves sideways too but changes no lane, and does not count.
     """
     s_ref, _ = pl.project(lane.centerline, lane.s, xy[None])
     s_ag, lat = pl.project(lane.centerline, lane.s, agent_xy)
     occupying = np.abs(lat) < lane.width / 2 + margin
-    may_move_in = np.ones(len(lat), dtype=bool) if changing is None else np.asarray(changing, dtype=bool)
-    if np.any(may_move_in):
+    changing = np.asarray(changing, dtype=bool)
+    if np.any(changing):
         k = np.clip(np.searchsorted(lane.s, s_ag) - 1, 0, len(lane.s) - 2)
         seg = lane.centerline[k + 1] - lane.centerline[k]
         dh = heading - np.arctan2(seg[:, 1], seg[:, 0])
         towards = -np.sign(lat) * speed * np.sin(dh) > 0.2
-        occupying |= may_move_in & (np.abs(lat) < 1.6 * lane.width) & towards
+        occupying |= changing & (np.abs(lat) < 1.6 * lane.width) & towards
     return s_ag - s_ref[0], occupying
 
 
@@ -106,7 +112,8 @@ def choose_lane(veh, agents, index: int, a_now: float, ego: int) -> int | None:
         tl = town.lanes[target]
         if tl.length - float(pl.project(tl.centerline, tl.s, xy[None])[0][0]) < MIN_LANE_LEFT:
             continue
-        along, occupying = lane_occupants(tl, xy, agents.xy[idx], agents.heading[idx], agents.speed[idx])
+        along, occupying = lane_occupants(tl, xy, agents.xy[idx], agents.heading[idx], agents.speed[idx],
+                                          changing_lanes(agents)[idx])
         half = 0.5 * (veh.length + agents.length[idx])
         gaps = np.where(along > 0, along - half, -along - half)
         ahead, behind = occupying & (along > 0), occupying & (along <= 0)
