@@ -100,13 +100,16 @@ def transfuser_config(overrides: dict | None = None) -> dict:
     layout = config["bev_semantic_layout"]
     if layout not in BEV_SEMANTIC_LAYOUTS:
         raise ValueError(f"TransFuser config: bev_semantic_layout = {layout!r}; known: {BEV_SEMANTIC_LAYOUTS}")
-    for needs, what in ((layout == "aligned", "bev_semantic_layout = 'aligned'"),
-                        (config["occupancy_forecast"], "occupancy_forecast (its head always reads the rows ahead)")):
-        ahead = (config["bev_pixel_height"] * config["bev_pixel_size"], config["lidar_max_x"])
-        across = (config["bev_pixel_width"] * config["bev_pixel_size"], config["lidar_max_y"] - config["lidar_min_y"])
-        if needs and (ahead[0] != ahead[1] or across[0] != across[1] or config["lidar_min_x"] >= 0):
-            raise ValueError(f"TransFuser config: {what} needs the BEV target to cover the LiDAR area ahead of the "
-                             f"ego: target {ahead[0]} x {across[0]} m vs LiDAR x 0..{ahead[1]}, y {across[1]} m wide")
+    # both read the feature rows ahead of the ego, so the BEV target must cover exactly that area
+    readers = [what for on, what in ((layout == "aligned", "bev_semantic_layout = 'aligned'"),
+                                     (config["occupancy_forecast"], "occupancy_forecast (its head reads them)"))
+               if on]
+    ahead = (config["bev_pixel_height"] * config["bev_pixel_size"], config["lidar_max_x"])
+    across = (config["bev_pixel_width"] * config["bev_pixel_size"], config["lidar_max_y"] - config["lidar_min_y"])
+    if readers and (ahead[0] != ahead[1] or across[0] != across[1] or config["lidar_min_x"] >= 0):
+        raise ValueError(f"TransFuser config: {' and '.join(readers)} needs the BEV target to cover the LiDAR area "
+                         f"ahead of the ego: target {ahead[0]} x {across[0]} m vs LiDAR x 0..{ahead[1]}, "
+                         f"y {across[1]} m wide")
     return config
 
 
