@@ -17,6 +17,7 @@ from e2e.agents.demo.losses import LOSS_DEFAULTS, mode_distances, planner_loss, 
 from e2e.agents.demo.planner import DeMoPlanner, resolve_planner_config
 from e2e.agents.registry import register_agent
 from e2e.agents.transfuser.agent import transfuser_sensor_config
+from e2e.agents.transfuser.detection import dense_detection_loss
 from e2e.agents.transfuser.features import TransfuserFeatureBuilder, TransfuserTargetBuilder
 from e2e.agents.transfuser.loss import agent_detection_loss, bev_semantic_loss, occupancy_forecast_loss
 from e2e.agents.transfuser.model import TransfuserEncoder, transfuser_config
@@ -30,7 +31,7 @@ OPTIMIZER_DEFAULTS = {"lr": 1e-4, "weight_decay": 1e-4}
 # config elsewhere (tools/eval_navsim.py agent_config=...), and not used.
 AGENT_DEFAULTS = {"agent": None, "checkpoint_path": None, "encoder": None, "planner": None, "loss": None,
                   **OPTIMIZER_DEFAULTS, "train": None}
-PERCEPTION_LOSS_DEFAULTS = {"bev_weight": 1.0, "agent_weight": 1.0, "occupancy_weight": 1.0}
+PERCEPTION_LOSS_DEFAULTS = {"bev_weight": 1.0, "agent_weight": 1.0, "occupancy_weight": 1.0, "detection_weight": 1.0}
 
 
 def planning_errors(trajectory: torch.Tensor, target: torch.Tensor,
@@ -108,8 +109,9 @@ class DeMoE2EAgent(AbstractAgent):
 
     def forward(self, features: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         encoded = self._transfuser_model(features)
-        out = {k: encoded[k] for k in ("agent_states", "agent_labels", "bev_semantic_map", "bev_occupancy")
-               if k in encoded}
+        out = {k: encoded[k] for k in ("agent_states", "agent_labels", "bev_semantic_map", "bev_occupancy",
+                                       "detection_heatmap", "detection_regression", "detected_agents",
+                                       "detected_agent_probs") if k in encoded}
         out.update(self._planner(encoded, features["status_feature"], features.get("lidar_feature")))
         return out
 
@@ -135,6 +137,10 @@ class DeMoE2EAgent(AbstractAgent):
             occupancy = occupancy_forecast_loss(targets, predictions)
             total = total + cfg["occupancy_weight"] * occupancy
             perception["occupancy"] = occupancy.detach()
+        if self._config["encoder"]["dense_detection"]:
+            heatmap, box = dense_detection_loss(targets, predictions, self._config["encoder"])
+            total = total + cfg["detection_weight"] * (heatmap + box)
+            perception.update(detection_heatmap=heatmap.detach(), detection_box=box.detach())
         return {"loss": total, **perception, **plan,
                 **planning_errors(predictions["trajectory"].detach(), targets["trajectory"],
                                   predictions["mode_trajectories"].detach())}

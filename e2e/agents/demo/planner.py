@@ -69,7 +69,9 @@ PLANNER_DEFAULTS: dict = {
     # The score heads (imitation and PDM) also read the encoder's own perception outputs along each mode's
     # trajectory: the predicted BEV semantic class probabilities at every waypoint and the distance from every
     # waypoint to the nearest detected agent (both detached): what drivable-area and collision scores hinge on,
-    # handed to the heads explicitly instead of being rediscovered in the pooled features.
+    # handed to the heads explicitly instead of being rediscovered in the pooled features. With the encoder's
+    # dense detection (encoder.dense_detection) the agents are its detections, moved at their detected velocity to
+    # each waypoint's time; otherwise the query head's boxes, where they are now.
     "perception_features": False,
     # With perception_features: also the current LiDAR sweep's above-ground occupancy near every waypoint (the
     # encoder's input raster, not a prediction): a short CPU training does not teach the agent head to detect
@@ -131,16 +133,23 @@ def perception_along(xy: torch.Tensor, perception: dict) -> torch.Tensor:
     """(B, K, T, 8 [+ 1 + 1]) perception at the waypoints xy (B, K, T, 2), ego frame: the semantic probabilities
     ``semantic`` (B, 7, H, W), rows along x from 0, columns along y centred, ``pixel_size`` m, bilinear, zero
     outside the map; and min over agents of (distance to the agent's centre + 20 m x (1 - its detection
-    probability)), clipped at 20 m and scaled to 0..1 (``agents`` (B, N, >=2) xy, ``agent_probs`` (B, N)); then
-    the LiDAR occupancy (``lidar``) and the forecast occupancy (``occupancy``) when given."""
+    probability)), clipped at 20 m and scaled to 0..1 (``agents`` (B, N, >=2) xy, ``agent_probs`` (B, N); with
+    ``agent_velocities`` (B, N, 2) the agents are first moved to each waypoint's time ``times`` (T,)); then the
+    LiDAR occupancy (``lidar``) and the forecast occupancy (``occupancy``) when given."""
     semantic, size = perception["semantic"], perception["pixel_size"]
     grid = _semantic_grid(xy, semantic.shape[-2:], size).flatten(1, 2)[:, :, None]  # (B, K*T, 1, 2)
     sampled = F.grid_sample(semantic, grid.to(semantic.dtype), align_corners=False).squeeze(-1)  # (B, 7, K*T)
     sampled = sampled.transpose(1, 2).reshape(*xy.shape[:-1], semantic.shape[1])
-    gap = torch.cdist(xy.flatten(1, 2), perception["agents"][..., :2].to(xy.dtype))  # (B, K*T, N)
-    gap = gap + AGENT_DISTANCE_SCALE * (1.0 - perception["agent_probs"].to(xy.dtype))[:, None]
+    agents = perception["agents"][..., :2].to(xy.dtype)  # (B, N, 2)
+    if "agent_velocities" in perception:  # where each agent will be at each waypoint's time, constant velocity
+        times = perception["times"].to(xy.dtype).reshape(1, -1, 1, 1)
+        agents = agents[:, None] + times * perception["agent_velocities"].to(xy.dtype)[:, None]  # (B, T, N, 2)
+        gap = (xy[:, :, :, None] - agents[:, None]).norm(dim=-1)  # (B, K, T, N)
+    else:
+        gap = torch.cdist(xy.flatten(1, 2), agents).view(*xy.shape[:-1], -1)
+    gap = gap + AGENT_DISTANCE_SCALE * (1.0 - perception["agent_probs"].to(xy.dtype))[:, None, None]
     nearest = gap.min(dim=-1).values.clamp(max=AGENT_DISTANCE_SCALE) / AGENT_DISTANCE_SCALE
-    channels = [sampled, nearest.view(*xy.shape[:-1], 1)]
+    channels = [sampled, nearest[..., None]]
     if "lidar" in perception:
         channels.append(lidar_occupancy_along(xy, perception["lidar"], perception["lidar_range"]))
     if "occupancy" in perception:
@@ -427,9 +436,14 @@ class DeMoPlanner(nn.Module):
         perception = None
         if self.config["perception_features"]:
             perception = {"semantic": encoder_out["bev_semantic_map"].detach().softmax(dim=1),
-                          "pixel_size": self.bev_pixel_size,
-                          "agents": encoder_out["agent_states"].detach(),
-                          "agent_probs": encoder_out["agent_labels"].detach().sigmoid()}
+                          "pixel_size": self.bev_pixel_size}
+            if "detected_agents" in encoder_out:  # the dense detection head's boxes, with their velocities
+                detected = encoder_out["detected_agents"].detach()
+                perception.update(agents=detected[..., :2], agent_velocities=detected[..., 5:7], times=self.times,
+                                  agent_probs=encoder_out["detected_agent_probs"].detach())
+            else:
+                perception.update(agents=encoder_out["agent_states"].detach(),
+                                  agent_probs=encoder_out["agent_labels"].detach().sigmoid())
             if self.config["perception_lidar"]:
                 if lidar_feature is None:
                     raise KeyError("DeMoPlanner: 'perception_lidar' needs the LiDAR feature (a LiDAR encoder, not "

@@ -5,7 +5,8 @@ LiDAR histogram, the ego status in TransFuser's order, the nearest vehicle boxes
 
 Two options go beyond NAVSIM (off by default, and then absent from the cache keys, so NAVSIM-layout caches stay
 valid): `lidar_seq_len` > 1 stacks earlier sweeps, moved into the current ego frame, so that motion is visible in
-the input; `occupancy_forecast` adds the target of where the agents will be at every future pose time.
+the input; `occupancy_forecast` adds the target of where the agents will be at every future pose time;
+`dense_detection` the boxes and velocities of the moving agents for the dense detection head.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import cv2
 import numpy as np
 import torch
 
+from e2e.agents.transfuser.detection import detection_boxes
 from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder, current_camera_image, status_vector, \
     stitch_cameras
 from navsim_io.geometry import absolute_to_relative_points, absolute_to_relative_se2, box_corners, \
@@ -266,7 +268,8 @@ class TransfuserFeatureBuilder(AbstractFeatureBuilder):
 
 class TransfuserTargetBuilder(AbstractTargetBuilder):
     """trajectory (8, 3), agent_states (30, 5), agent_labels (30,) bool, bev_semantic_map (128, 256) int64; with
-    occupancy_forecast also bev_occupancy (8, 128, 256) bool."""
+    occupancy_forecast also bev_occupancy (8, 128, 256) bool; with dense_detection also detection_boxes (64, 7)
+    and detection_valid (64,) bool (e2e.agents.transfuser.detection.detection_boxes)."""
 
     def __init__(self, config: dict):
         self._config = config
@@ -277,8 +280,11 @@ class TransfuserTargetBuilder(AbstractTargetBuilder):
     def cache_key(self) -> dict[str, Any]:
         keys = ["num_poses", "num_bounding_boxes", "lidar_min_x", "lidar_max_x", "lidar_min_y", "lidar_max_y",
                 "bev_pixel_width", "bev_pixel_height", "bev_pixel_size"]
-        if self._config["occupancy_forecast"]:
-            keys.append("occupancy_forecast")
+        for option in ("occupancy_forecast", "dense_detection"):
+            if self._config[option]:
+                keys.append(option)
+        if self._config["dense_detection"]:
+            keys.append("dense_detection_targets")
         return {k: self._config[k] for k in keys}
 
     def compute_targets(self, scene) -> dict[str, torch.Tensor]:
@@ -295,4 +301,8 @@ class TransfuserTargetBuilder(AbstractTargetBuilder):
         }
         if self._config["occupancy_forecast"]:
             targets["bev_occupancy"] = torch.from_numpy(occupancy_forecast(scene, self._config))
+        if self._config["dense_detection"]:
+            boxes, valid = detection_boxes(annotations.boxes, annotations.names, annotations.velocity_3d,
+                                           self._config)
+            targets["detection_boxes"], targets["detection_valid"] = torch.from_numpy(boxes), torch.from_numpy(valid)
         return targets

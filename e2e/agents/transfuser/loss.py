@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from scipy.optimize import linear_sum_assignment
 
+from e2e.agents.transfuser.detection import dense_detection_loss
+
 
 def _stable_bce_cost(gt_valid: torch.Tensor, pred_logits: torch.Tensor) -> torch.Tensor:
     """(B, n_pred, n_gt) BCE-with-logits of every prediction against every GT slot's validity, overflow-free."""
@@ -79,7 +81,7 @@ def trajectory_l1_loss(targets: dict, predictions: dict) -> torch.Tensor:
 
 def transfuser_loss(targets: dict, predictions: dict, config: dict) -> dict[str, torch.Tensor]:
     """{"loss": weighted total, "trajectory", "agent_class", "agent_box", "bev_semantic" (and "occupancy" with
-    occupancy_forecast): unweighted terms}."""
+    occupancy_forecast, "detection_heatmap" and "detection_box" with dense_detection): unweighted terms}."""
     terms = {"trajectory": trajectory_l1_loss(targets, predictions)}
     terms["agent_class"], terms["agent_box"] = agent_detection_loss(targets, predictions, config)
     terms["bev_semantic"] = bev_semantic_loss(targets, predictions)
@@ -90,4 +92,8 @@ def transfuser_loss(targets: dict, predictions: dict, config: dict) -> dict[str,
     if config["occupancy_forecast"]:
         terms["occupancy"] = occupancy_forecast_loss(targets, predictions)
         terms["loss"] = terms["loss"] + config["occupancy_weight"] * terms["occupancy"]
+    if config["dense_detection"]:
+        terms["detection_heatmap"], terms["detection_box"] = dense_detection_loss(targets, predictions, config)
+        terms["loss"] = terms["loss"] + config["dense_detection_weight"] * (terms["detection_heatmap"]
+                                                                           + terms["detection_box"])
     return terms

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from e2e.agents.transfuser.detection import DenseDetectionHead, decode_detections
 from e2e.agents.transfuser.features import lidar_resolution
 from navsim_io.config import merge
 
@@ -78,9 +79,17 @@ TRANSFUSER_DEFAULTS: dict[str, Any] = {
     # occupancy_forecast: a head that predicts, on the BEV semantic grid, where the moving agents will be at each
     # of the num_poses future times (BCE, weight occupancy_weight), reading the feature rows ahead of the ego (as
     # the 'aligned' layout): dense, collision-relevant supervision instead of box detection from a few BEV tokens.
+    # dense_detection: a CenterNet-style head on the LiDAR stem (e2e.agents.transfuser.detection) that finds the
+    # moving agents with their boxes and velocities, supervised per pixel (weight dense_detection_weight); the
+    # planner's collision scores read its decoded detections instead of the query head's boxes.
     "lidar_seq_len": 1,
     "occupancy_forecast": False,
     "occupancy_weight": 10.0,
+    "dense_detection": False,
+    "dense_detection_channels": 32,
+    "dense_detection_targets": 64,   # the nearest boxes kept as the target
+    "dense_detections": 32,          # the strongest heatmap peaks decoded as detections
+    "dense_detection_weight": 1.0,
     "lr": 1e-4,
 }
 BEV_SEMANTIC_LAYOUTS = ("navsim", "aligned")
@@ -97,6 +106,8 @@ def transfuser_config(overrides: dict | None = None) -> dict:
     if not 1 <= config["lidar_seq_len"] <= 4:
         raise ValueError(f"TransFuser config: lidar_seq_len = {config['lidar_seq_len']} must be 1..4 (the history "
                          "frames of a NAVSIM scene)")
+    if config["dense_detection"] and config["latent"]:
+        raise ValueError("TransFuser config: dense_detection reads the LiDAR branch; the latent TransFuser has none")
     layout = config["bev_semantic_layout"]
     if layout not in BEV_SEMANTIC_LAYOUTS:
         raise ValueError(f"TransFuser config: bev_semantic_layout = {layout!r}; known: {BEV_SEMANTIC_LAYOUTS}")
@@ -236,7 +247,8 @@ def _stages(encoder: nn.Module) -> list[list[str]]:
 
 
 class TransfuserBackbone(nn.Module):
-    """Image and LiDAR ResNets fused at 4 scales; returns (bev_feature_upscale, fused_features)."""
+    """Image and LiDAR ResNets fused at 4 scales; returns (bev_feature_upscale, fused_features, lidar_stem): the
+    last is the LiDAR stem's output (stride 2, before fusion), what the dense detection head reads."""
 
     def __init__(self, config: dict):
         super().__init__()
@@ -287,18 +299,19 @@ class TransfuserBackbone(nn.Module):
         p4 = self.relu(self.up_conv5(self.upsample(p5)))
         return self.relu(self.up_conv4(self.upsample2(p4)))
 
-    def forward(self, image: torch.Tensor, lidar: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, image: torch.Tensor,
+                lidar: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if self.config["latent"]:
             lidar = self.lidar_latent.repeat(image.shape[0], 1, 1, 1)
         elif lidar is None:
             raise ValueError("TransfuserBackbone: 'lidar_feature' is required unless latent=True")
         image = self._run(self.image_encoder, self._image_stages[0], image)
-        lidar = self._run(self.lidar_encoder, self._lidar_stages[0], lidar)
+        lidar = stem = self._run(self.lidar_encoder, self._lidar_stages[0], lidar)
         for i in range(4):
             image = self._run(self.image_encoder, self._image_stages[i + 1], image)
             lidar = self._run(self.lidar_encoder, self._lidar_stages[i + 1], lidar)
             image, lidar = self._fuse(image, lidar, i)
-        return self.top_down(lidar), lidar
+        return self.top_down(lidar), lidar, stem
 
 
 def bev_head(channels: int, outputs: int, config: dict) -> nn.Sequential:
@@ -371,6 +384,9 @@ class TransfuserEncoder(nn.Module):
         self._tf_decoder = nn.TransformerDecoder(layer, config["tf_num_layers"])
         if config["occupancy_forecast"]:
             self._occupancy_head = bev_head(bev_ch, config["num_poses"], config)
+        if config["dense_detection"]:
+            stem_channels = self._backbone.lidar_encoder.feature_info.channels()[0]
+            self._dense_detection_head = DenseDetectionHead(stem_channels, config["dense_detection_channels"])
         radius = max(abs(config[k]) for k in ("lidar_min_x", "lidar_max_x", "lidar_min_y", "lidar_max_y"))
         self._agent_head = AgentHead(d, ffn, radius)
         self._trajectory_head = TrajectoryHead(config["num_poses"], d, ffn)
@@ -378,7 +394,7 @@ class TransfuserEncoder(nn.Module):
     def forward(self, features: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         camera = features["camera_feature"]
         status = features["status_feature"]
-        bev_feature_upscale, fused = self._backbone(camera, features.get("lidar_feature"))
+        bev_feature_upscale, fused, lidar_stem = self._backbone(camera, features.get("lidar_feature"))
         bev_tokens = self._bev_downscale(fused).flatten(-2, -1).permute(0, 2, 1)
         status_token = self._status_encoding(status)
         keyval = torch.cat([bev_tokens, status_token[:, None]], dim=1) + self._keyval_embedding.weight[None]
@@ -397,5 +413,11 @@ class TransfuserEncoder(nn.Module):
         if self.config["occupancy_forecast"]:
             # agents are small: each forecast pixel is read from the features of the place it covers
             out["bev_occupancy"] = self._occupancy_head(rows_ahead(bev_feature_upscale, self.config))
+        if self.config["dense_detection"]:
+            heatmap, regression = self._dense_detection_head(lidar_stem)
+            out["detection_heatmap"], out["detection_regression"] = heatmap, regression
+            with torch.no_grad():
+                out["detected_agents"], out["detected_agent_probs"] = decode_detections(
+                    heatmap, regression, self.config, self.config["dense_detections"])
         out.update(self._agent_head(agent_queries))
         return out
