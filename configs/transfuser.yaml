@@ -64,7 +64,13 @@ bev_down_sample_factor: 4
 bev_upsample_factor: 2
 bev_semantic_layout: navsim    # navsim: the head reads the whole +-32 m map (NAVSIM's checkpoints need it); aligned: only x >= 0
 
-# beyond NAVSIM (off here; NAVSIM's checkpoints load only without them): stacked LiDAR sweeps, occupancy forecast
+# beyond NAVSIM (off here; NAVSIM's checkpoints load only without them): stacked LiDAR sweeps, occupancy forecast,
+# dense (CenterNet-style) agent detection on the LiDAR stem (docs/model.md, 'Dense agent detection')
 lidar_seq_len: 1
 occupancy_forecast: false
 occupancy_weight: 10.0
+dense_detection: false
+dense_detection_channels: 32
+dense_detection_targets: 64
+dense_detections: 32
+dense_detection_weight: 1.0

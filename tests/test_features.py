@@ -203,6 +203,16 @@ def test_transfuser_builders_on_a_scene(tmp_path):
     assert int(targets["agent_labels"].sum()) == 4
     assert targets["bev_semantic_map"].shape == (128, 256) and targets["bev_semantic_map"][40, 128] == 3
     assert (targets["bev_semantic_map"] == 5).any()
+    assert "detection_boxes" not in targets
+    detecting = TransfuserTargetBuilder({**config, "dense_detection": True, "dense_detection_targets": 64})
+    dense = detecting.compute_targets(scene)
+    annotations = scene.frames[3].annotations
+    moving = [i for i, name in enumerate(annotations.names) if name in ("vehicle", "pedestrian", "bicycle")
+              and np.abs(annotations.boxes[i, :2]).max() < 32]
+    assert dense["detection_boxes"].shape == (64, 7) and int(dense["detection_valid"].sum()) == len(moving) > 0
+    nearest = min(moving, key=lambda i: np.hypot(*annotations.boxes[i, :2]))
+    assert dense["detection_boxes"][0].numpy() == pytest.approx(
+        [*annotations.boxes[nearest, [0, 1, 6, 3, 4]], *annotations.velocity_3d[nearest, :2]], abs=1e-5)
 
     ego = EgoStatusFeatureBuilder().compute_features(agent_input)["ego_status"]
     assert ego.tolist() == pytest.approx([*current.ego_velocity, *current.ego_acceleration,
