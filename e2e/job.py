@@ -30,7 +30,7 @@ from torch.utils.data import Subset
 
 from e2e.agents import agent_section, build_agent, resolved_agent_config
 from e2e.anchors import fit_anchors
-from e2e.checkpoints import load_checkpoint, load_model_state
+from e2e.checkpoints import load_checkpoint, load_model_state, save_checkpoint
 from e2e.data import Dataset, collate, feature_cache_root
 from e2e.experiment import Experiment, experiment_root
 from e2e.pdm_targets import ModeScorer, WithAnchorScores, WithSceneIndex, load_or_score, training_trajectories
@@ -227,12 +227,16 @@ def train_agent(cfg: dict, agent_cfg: dict, train_cfg: dict, experiment: Experim
                                            "max_train_scenes")}}
     if own_dir and info.is_main:
         experiment.prepare(config)
-    result = fit(agent, train_set, val_set, experiment, config, collate_fn=collate,
-                 epoch_metrics=validation_scorer(cfg, agent, cache, info))
+    val_scorer = validation_scorer(cfg, agent, cache, info)
+    result = fit(agent, train_set, val_set, experiment, config, collate_fn=collate, epoch_metrics=val_scorer)
     chosen = experiment.best_checkpoint if cfg["eval"]["checkpoint"] == "best" and result.best_checkpoint \
         else experiment.last_checkpoint
     state = load_checkpoint(chosen, map_location=device)
     load_model_state(agent, state, chosen)
+    refit_epochs = (agent.training_request() or {}).get("pdm_refit_epochs", 0)
+    if refit_epochs:
+        chosen, state = refit_selection(agent, train_set, chosen, state, refit_epochs, int(train_cfg["seed"]),
+                                        experiment, val_scorer, info, device)
     agent.eval()  # stays on the training device for the evaluation's inference
     epochs = result.epochs
     return agent, {"checkpoint": str(chosen), "weights": {"epoch": state["epoch"], "step": state["step"]},
@@ -240,6 +244,36 @@ def train_agent(cfg: dict, agent_cfg: dict, train_cfg: dict, experiment: Experim
                    "feature_cache_seconds": round(cache_s, 1), "steps": result.steps,
                    "final_train_loss": epochs[-1]["train_loss"] if epochs else None,
                    "final_val_loss": epochs[-1].get("val_loss") if epochs else None}
+
+
+def refit_selection(agent, train_set, chosen: Path, state: dict, epochs: int, seed: int, experiment: Experiment,
+                    val_scorer, info, device) -> tuple[Path, dict]:
+    """The second training stage of the chosen weights (planner pdm_refit_epochs, e2e.pdm_head_refit), saved as
+    checkpoints/refit.pt with where it came from; a refit.pt of the same weights and settings is loaded instead of
+    being redone. Prints the validation PDM score before and after. Returns (refit.pt, its state)."""
+    path = experiment.checkpoints_dir / "refit.pt"
+    source = {"checkpoint": chosen.name, "epoch": state["epoch"], "step": state["step"], "epochs": epochs,
+              "seed": seed}
+    if path.is_file():
+        saved = load_checkpoint(path, map_location=device)
+        if saved.get("pdm_refit", {}).get("source") == source:
+            load_model_state(agent, saved, path)
+            return path, saved
+    t0 = time.perf_counter()
+    agent.eval()
+    before = val_scorer(agent, state["epoch"]) if val_scorer else {}
+    report = agent.refit_selection(train_set, epochs, seed)
+    after = val_scorer(agent, state["epoch"]) if val_scorer else {}
+    record = {"source": source, **report, "val_pdms_before": before.get("val_pdms"),
+              "val_pdms_after": after.get("val_pdms")}
+    if info.is_main:
+        val = (f"; validation PDMS {before['val_pdms']:.1f} -> {after['val_pdms']:.1f}" if before and after
+               else "")
+        print(f"[{agent.name()}] PDM-head refit of {chosen.name}: {epochs} epochs on the final modes of "
+              f"{report['scenes']} training scenes in {time.perf_counter() - t0:.0f} s, BCE "
+              f"{report['loss_before']:.4f} -> {report['loss_after']:.4f}{val}", flush=True)
+        save_checkpoint(path, {**state, "model": agent.state_dict(), "pdm_refit": record})
+    return path, {**state, "pdm_refit": record}
 
 
 def evaluate_agents(cfg: dict, agents: list, weights: dict, experiment: Experiment, split: str,

@@ -52,14 +52,16 @@ def test_main_job_scores_every_agent_and_reuses_finished_work(tiny_world, capsys
 
 
 def test_protocol_over_seeds_with_an_anchored_pdm_aware_planner(tiny_world, tmp_path, capsys, monkeypatch):
-    """tools/bench_planners.py: the main job per seed (anchors fitted and PDM-scored on the training scenes), then
-    mean ± std over seeds on the validation and test splits and the paired difference to the matched TransFuser."""
+    """tools/bench_planners.py: the main job per seed (anchors fitted and PDM-scored on the training scenes, the
+    PDM head refitted on the final modes), then mean ± std over seeds on the validation and test splits and the
+    paired difference to the matched TransFuser."""
     from tools import bench_planners
 
     _, data, _ = tiny_world
     config = tmp_path / "anchored.yaml"
     config.write_text(yaml.safe_dump({"agent": "demo_e2e", "encoder": ENCODER,
-                                      "planner": {**PLANNER, "mode_anchors": True, "pdm_scoring": "v1.1"},
+                                      "planner": {**PLANNER, "mode_anchors": True, "pdm_scoring": "v1.1",
+                                                  "pdm_refit_epochs": 2},
                                       "train": {"epochs": 1, "batch_size": 4, "monitor": "val_pdms",
                                                 "monitor_mode": "max"}}))
     monkeypatch.setenv("DEMO_E2E_DATA", str(data))
@@ -82,6 +84,9 @@ def test_protocol_over_seeds_with_an_anchored_pdm_aware_planner(tiny_world, tmp_
     state = torch.load(seed1 / "checkpoints" / "last.pt", weights_only=True)
     anchors = state["model"]["_planner.anchors"]
     assert anchors.shape == (PLANNER["num_modes"], 8, 3) and anchors.abs().sum() > 0  # fitted, not the zeros
+    refit = torch.load(seed1 / "checkpoints" / "refit.pt", weights_only=True)["pdm_refit"]
+    assert refit["source"]["epochs"] == 2 and refit["source"]["checkpoint"] == "best.pt" and refit["scenes"] > 0
+    assert "PDM-head refit of best.pt: 2 epochs" in captured.out
     mlp_seeds = {yaml.safe_load((tmp_path / "exp" / f"proto_seed{s}" / "baselines" / "ego_mlp" / "config.yaml")
                                 .read_text())["train"]["seed"] for s in (0, 1)}
     assert mlp_seeds == {0, 1}  # the baselines follow the seed

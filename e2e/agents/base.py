@@ -58,8 +58,12 @@ class AbstractAgent(nn.Module, ABC):
         | "v2", "pdm_targets": None | "anchors" | "modes"}: K > 0 anchors fitted on the training split
         (e2e.anchors, installed with `set_anchors`); with a metric, the train split's metric cache and either every
         anchor's PDM sub-scores in every training scene (targets' ``anchor_scores``) or a scorer of the predicted
-        modes (`set_mode_scorer`, targets' ``scene_index``) (e2e.pdm_targets)."""
+        modes (`set_mode_scorer`, targets' ``scene_index``) (e2e.pdm_targets); "pdm_refit_epochs": E > 0 asks for
+        the second stage `refit_selection` on the training set after `fit` (e2e.pdm_head_refit)."""
         return None
+
+    def refit_selection(self, train_set, epochs: int, seed: int) -> dict:
+        raise NotImplementedError(f"{type(self).__name__} has no PDM-aware mode selection to refit")
 
     def set_anchors(self, anchors: torch.Tensor) -> None:
         raise NotImplementedError(f"{type(self).__name__} plans over no trajectory vocabulary")

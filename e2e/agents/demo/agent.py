@@ -22,6 +22,7 @@ from e2e.agents.transfuser.features import TransfuserFeatureBuilder, TransfuserT
 from e2e.agents.transfuser.loss import agent_detection_loss, bev_semantic_loss, occupancy_forecast_loss
 from e2e.agents.transfuser.model import TransfuserEncoder, transfuser_config
 from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder
+from e2e.pdm_head_refit import refit_pdm_head
 from navsim_io.config import merge
 from navsim_io.scene import SensorConfig, TrajectorySampling
 
@@ -155,7 +156,22 @@ class DeMoE2EAgent(AbstractAgent):
         if not planner["mode_anchors"] and metric is None:
             return None
         return {"num_anchors": planner["num_modes"] if planner["mode_anchors"] else 0, "pdm_metric": metric,
-                "pdm_targets": planner["pdm_targets"] if metric else None}
+                "pdm_targets": planner["pdm_targets"] if metric else None,
+                "pdm_refit_epochs": planner["pdm_refit_epochs"]}
+
+    def selection_pdm_head(self) -> torch.nn.Module:
+        """The PDM head whose predicted score picks the driven mode: the last cascade layer's."""
+        if self._config["planner"]["pdm_scoring"] == "off":
+            raise ValueError("demo_e2e: no PDM head (planner pdm_scoring: off)")
+        return self._planner.hybrid[-1].pdm_head
+
+    def refit_selection(self, train_set, epochs: int, seed: int) -> dict:
+        """The second training stage of planner option pdm_refit_epochs (e2e.pdm_head_refit) on ``train_set``
+        (samples with ``scene_index``, scored by the installed mode scorer)."""
+        if self._mode_scorer is None:
+            raise RuntimeError("demo_e2e: the PDM-head refit scores the final modes with the mode scorer "
+                               "(set_mode_scorer; the training job installs one)")
+        return refit_pdm_head(self, train_set, self._mode_scorer, epochs, seed)
 
     def set_anchors(self, anchors: torch.Tensor) -> None:
         self._planner.set_anchors(anchors)

@@ -66,6 +66,10 @@ PLANNER_DEFAULTS: dict = {
     # step (what is driven); "anchors" = the fixed anchors, scored once per scene (needs mode_anchors).
     "pdm_targets": "modes",
     "selection_imitation_weight": 1.0,
+    # A second training stage (e2e.pdm_head_refit): after training, the last cascade layer's PDM head (the one the
+    # driven mode is chosen by) is trained for this many more epochs on the scored final modes of the training
+    # scenes, everything else frozen; 0 = off. Needs pdm_scoring and pdm_targets: modes.
+    "pdm_refit_epochs": 0,
     # The score heads (imitation and PDM) also read the encoder's own perception outputs along each mode's
     # trajectory: the predicted BEV semantic class probabilities at every waypoint and the distance from every
     # waypoint to the nearest detected agent (both detached): what drivable-area and collision scores hinge on,
@@ -111,6 +115,9 @@ def resolve_planner_config(config: dict | None) -> dict:
     if resolved["pdm_scoring"] != "off" and resolved["pdm_targets"] == "anchors" and not resolved["mode_anchors"]:
         raise ValueError("planner config 'pdm_targets: anchors' needs 'mode_anchors': true (the heads learn the "
                          "scores of the anchors)")
+    if resolved["pdm_refit_epochs"] and (resolved["pdm_scoring"] == "off" or resolved["pdm_targets"] != "modes"):
+        raise ValueError("planner config 'pdm_refit_epochs' refits the PDM head on the scored final modes: it needs "
+                         "'pdm_scoring' (v1.1 or v2) and 'pdm_targets: modes'")
     for key in ("perception_lidar", "perception_occupancy"):
         if resolved[key] and not resolved["perception_features"]:
             raise ValueError(f"planner config '{key}: true' needs 'perception_features: true'")
