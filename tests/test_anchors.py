@@ -84,7 +84,8 @@ def test_anchors_travel_with_the_checkpoint(tmp_path):
                            "agent": "demo_e2e", "agent_config": agent.config, "model": agent.state_dict()})
     loaded = agent_from_checkpoint(path)
     assert torch.equal(loaded._planner.anchors, anchors)
-    assert agent.training_request() == {"num_anchors": 3, "pdm_metric": "v1.1", "pdm_targets": "anchors"}
+    assert agent.training_request() == {"num_anchors": 3, "pdm_metric": "v1.1", "pdm_targets": "anchors",
+                                       "pdm_refit_epochs": 0}
     with pytest.raises(ValueError, match="anchors of shape"):
         agent.set_anchors(torch.zeros(4, 8, 3))
 
