@@ -117,7 +117,7 @@ def format_mode_report(report: dict) -> str:
              f"(best mode) {100 * s['oracle']:.1f}, mean over modes {100 * s['mode mean']:.1f}",
              "rules that do not look at the scene: " + ", ".join(f"{k} {100 * v:.1f}"
                                                                 for k, v in report["no_skill"].items()),
-             f"{'sub-score':34s} {'selected':>9s} {'oracle':>9s} {'mode mean':>9s}"]
+             f"{'sub-score':34s} {'selected':>9s} {'best mode':>9s} {'mode mean':>9s}"]
     lines += [f"{c:34s} {100 * v['selected']:9.1f} {100 * v['oracle']:9.1f} {100 * v['mode mean']:9.1f}"
               for c, v in report["sub_scores"].items()]
     lines.append("points lost to the oracle, by the first failing sub-score of the selected mode:")
