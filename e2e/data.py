@@ -15,14 +15,16 @@ import hashlib
 import json
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import torch
+from torch.utils.data import DataLoader
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save
 from tqdm import tqdm
 
 from e2e.features import AbstractFeatureBuilder, AbstractTargetBuilder
+from e2e.runtime import to_device
 from navsim_io.dataset import dataset_id
 from navsim_io.fileio import atomic_write_bytes
 from navsim_io.parallel import pool_context
@@ -326,3 +328,13 @@ def collate(batch: Sequence[tuple[dict, dict]]) -> tuple[dict[str, torch.Tensor]
         return out
 
     return stack([b[0] for b in batch], "feature"), stack([b[1] for b in batch], "target")
+
+
+def predict_batches(agent, dataset, batch_size: int = 16) -> Iterator[tuple[dict, dict]]:
+    """(agent outputs, targets) of every batch of ``dataset`` in order, the agent in eval mode on its own device,
+    without gradients: the inference pass of validation scoring, mode diagnostics and the PDM-head refit."""
+    device = next(agent.parameters()).device
+    agent.eval()
+    with torch.no_grad():
+        for features, targets in DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate):
+            yield agent(to_device(features, device)), targets

@@ -260,7 +260,6 @@ def refit_selection(agent, train_set, chosen: Path, state: dict, epochs: int, se
             load_model_state(agent, saved, path)
             return path, saved
     t0 = time.perf_counter()
-    agent.eval()
     before = val_scorer(agent, state["epoch"]) if val_scorer else {}
     report = agent.refit_selection(train_set, epochs, seed)
     after = val_scorer(agent, state["epoch"]) if val_scorer else {}

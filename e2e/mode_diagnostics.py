@@ -13,11 +13,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-import torch
-from torch.utils.data import DataLoader
 
-from e2e.data import collate
-from e2e.runtime import to_device
+from e2e.data import predict_batches
 from navsim_io.pdm.rows import metric_columns
 from navsim_io.pdm.scorer import score_proposals
 
@@ -29,20 +26,16 @@ SOFT_FAILURES = ("time_to_collision_within_bound",)  # a weighted term that is 0
 def collect_modes(agent, dataset, batch_size: int = 16) -> dict[str, np.ndarray]:
     """Every scene's modes (N, K, T, 3), the selected mode's index (N,) and, for PDM-aware heads, the predicted
     sub-score probabilities (N, K, M) of the last cascade layer (``predicted``, in the planner's column order)."""
-    device = next(agent.parameters()).device
-    agent.eval()
     out: dict[str, list] = {"modes": [], "selected": [], "predicted": []}
-    with torch.no_grad():
-        for features, _ in DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate):
-            result = agent(to_device(features, device))
-            if "mode_trajectories" not in result:
-                raise ValueError(f"agent {agent.name()} plans one trajectory: mode diagnostics need a multi-mode "
-                                 "planner (outputs 'mode_trajectories')")
-            out["modes"].append(result["mode_trajectories"].float().cpu().numpy())
-            scores = result.get("selection_scores", result.get("mode_scores"))
-            out["selected"].append(scores.argmax(dim=1).cpu().numpy())
-            if "layer_pdm_logits" in result:
-                out["predicted"].append(result["layer_pdm_logits"][-1].float().sigmoid().cpu().numpy())
+    for result, _ in predict_batches(agent, dataset, batch_size):
+        if "mode_trajectories" not in result:
+            raise ValueError(f"agent {agent.name()} plans one trajectory: mode diagnostics need a multi-mode "
+                             "planner (outputs 'mode_trajectories')")
+        out["modes"].append(result["mode_trajectories"].float().cpu().numpy())
+        scores = result.get("selection_scores", result.get("mode_scores"))
+        out["selected"].append(scores.argmax(dim=1).cpu().numpy())
+        if "layer_pdm_logits" in result:
+            out["predicted"].append(result["layer_pdm_logits"][-1].float().sigmoid().cpu().numpy())
     return {k: np.concatenate(v) for k, v in out.items() if v}
 
 

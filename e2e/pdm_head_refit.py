@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch.utils.data import DataLoader
 
-from e2e.data import collate
-from e2e.runtime import to_device
+from e2e.data import predict_batches
 
 REFIT_DEFAULTS = {"lr": 1e-3, "weight_decay": 1e-3, "batch_size": 64}
 
@@ -24,16 +22,11 @@ def final_mode_samples(agent, dataset, scorer, batch_size: int = 16) -> tuple[to
     ``scene_index``), (N, K, C), and those modes' PDM sub-scores from ``scorer`` (e2e.pdm_targets.ModeScorer),
     (N, K, M), M the head's outputs."""
     head = agent.selection_pdm_head()
-    device = next(agent.parameters()).device
     captured: list[torch.Tensor] = []
     hook = head.register_forward_hook(lambda module, inputs, output: captured.append(inputs[0].detach()))
-    scores = []
-    agent.eval()
     try:
-        with torch.no_grad():
-            for features, targets in DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate):
-                out = agent(to_device(features, device))
-                scores.append(scorer(targets["scene_index"], out["mode_trajectories"][None])[0])
+        scores = [scorer(targets["scene_index"], out["mode_trajectories"][None])[0]
+                  for out, targets in predict_batches(agent, dataset, batch_size)]
     finally:
         hook.remove()
     outputs = head[-1].out_features

@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
-from e2e.data import collate
-from e2e.runtime import to_device
+from e2e.data import predict_batches
 from navsim_io.pdm.metric_cache import MetricCache
 from navsim_io.pdm.rows import metric_columns
 from navsim_io.pdm.scorer import score_proposals
@@ -29,13 +27,8 @@ class ValidationPDMScore:
 
     def trajectories(self, agent) -> np.ndarray:
         """(N, T, 3) planned trajectory of every validation scene, in dataset order."""
-        device = next(agent.parameters()).device
-        loader = DataLoader(self._dataset, batch_size=self._batch_size, shuffle=False, collate_fn=collate)
-        out = []
-        with torch.no_grad():
-            for features, _ in loader:
-                out.append(agent(to_device(features, device))["trajectory"].float().cpu().numpy())
-        return np.concatenate(out)
+        return np.concatenate([out["trajectory"].float().cpu().numpy()
+                               for out, _ in predict_batches(agent, self._dataset, self._batch_size)])
 
     def __call__(self, agent, epoch: int) -> dict[str, float]:
         rows = [score_proposals(self._worlds[token], trajectory[None].astype(np.float64), self._metric)[0]
