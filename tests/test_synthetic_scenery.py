@@ -44,9 +44,9 @@ def small(tmp_path_factory):
     return root, meta
 
 
-def test_presets_turn_looks_and_occluders_on_except_default():
-    assert presets.PRESETS["default"].scenery == presets.SceneryConfig(looks=False, occluders=False)
-    for name in ("tiny", "large"):
+def test_every_preset_turns_looks_and_occluders_on_and_the_dataclass_leaves_them_off():
+    assert presets.SceneryConfig() == presets.SceneryConfig(looks=False, occluders=False)
+    for name in ("tiny", "default", "large"):
         assert presets.PRESETS[name].scenery == presets.SceneryConfig(looks=True, occluders=True)
 
 

@@ -44,6 +44,8 @@ LANE_CHANGE_S = 4.0
 FRONT_LENGTH = vehicle.FRONT_LENGTH  # rear axle -> front bumper
 CURVE_LAT_ACC = 2.0        # m/s^2 on open-road curves
 TURN_LAT_ACC = 1.4         # m/s^2 on junction connectors (tight turns)
+APPROACH_DECEL = 2.5       # m/s^2 it brakes at for a curve or turn ahead (later and firmer than a gentle 1.6: less
+                           # time crawling towards the many junctions of a small town, the same speed in the turn)
 TTC_HORIZON_S = 1.2        # the straight-ahead projection kept clear (NAVSIM's TTC looks 1 s ahead)
 TTC_MARGIN = 0.35          # m added around every box (laterally) and before it
 TTC_STANDOFF = 1.5         # m the projection stops short of a box (the ego never creeps up to one)
@@ -201,7 +203,7 @@ class Expert:
         if target is not None and self._gap_free(target, agents):
             self._change_to(target, t)
 
-    def _turn_speed(self, v_max: float, horizon: float = 45.0, decel: float = 1.6) -> float:
+    def _turn_speed(self, v_max: float, horizon: float = 45.0, decel: float = APPROACH_DECEL) -> float:
         """Highest speed that reaches every junction connector within `horizon` at TURN_LAT_ACC for its sharpest
         curvature, held through the whole connector (a driver who stays slow until the turn is done)."""
         v = v_max
@@ -271,7 +273,7 @@ class Expert:
         self._maybe_change_lane(t, dt, agents)
         lane = self.town.lanes[self.current_lane()]
         v_max = self.speed_factor * lane.speed_limit
-        v0 = min(self.path.curve_speed(self.s, v_max, CURVE_LAT_ACC, 1.6), self._turn_speed(v_max))
+        v0 = min(self.path.curve_speed(self.s, v_max, CURVE_LAT_ACC, APPROACH_DECEL), self._turn_speed(v_max))
         horizon = max(35.0, self.v * 4.5 + 15.0)
         half = EGO_LENGTH / 2
         centre = self.s + REAR_AXLE_TO_CENTER

@@ -106,8 +106,8 @@ def apply_rules(values: Any, rules: Mapping[str, Rule], source: str = "") -> dic
 @dataclass(frozen=True)
 class SceneryConfig:
     """Camera looks (looks.py: day, overcast, dusk, fog and a per-log exposure) and roadside occluders (roadside.py:
-    buildings, walls, parked trucks). Both off by default: the default dataset is the one every published number
-    was measured on, and with them off no draw is spent on them, so it stays byte-identical."""
+    buildings, walls, parked trucks). Off in the dataclass (then no draw is spent on them); every preset turns both
+    on."""
 
     looks: bool = False
     occluders: bool = False
@@ -153,14 +153,19 @@ class Preset:
 # log's windows (near-static and constant-velocity-solved scenes go, then the command mix is matched to navtrain's),
 # so the default's 64 test logs give >= 500 navtest scenes from >= 30 logs; navval is the same filter on 16 held-out
 # trainval logs (model choices are made there, never on navtest).
+# The traffic of the default and large worlds: cutters in 40 % of the logs, MOBIL lane changes of all traffic and a
+# jaywalker in 10 % of the logs, the smallest shares that put every scenario kind (cut-in, occluded lead, junction
+# turn, lane change, ...) at >= 5 % of the default navtest (docs/synthetic_world.md, 'Measured').
+HARDER_TRAFFIC = TrafficConfig(cut_in_prob=0.4, lane_changes=True, jaywalker_prob=0.1)
 PRESETS = {
     "tiny": Preset("tiny", 1, 1, 30, (144, 256), (36, 64), LidarSpec(rings=16, azimuth_steps=360, max_range=60.0),
                    TrafficConfig(pedestrians=40, lane_changes=True, cut_in_prob=0.6, jaywalker_prob=1.0), val_logs=1,
                    scenery=SceneryConfig(looks=True, occluders=True)),  # tests cover them
     "default": Preset("default", 48, 64, 40, (270, 480), (90, 160), LidarSpec(rings=16, azimuth_steps=400,
-                                                                              max_range=64.0), val_logs=16),
+                                                                              max_range=64.0),
+                      HARDER_TRAFFIC, val_logs=16, scenery=SceneryConfig(looks=True, occluders=True)),
     "large": Preset("large", 160, 120, 60, (360, 640), (144, 256), LidarSpec(rings=32, azimuth_steps=1024),
-                    val_logs=40, scenery=SceneryConfig(looks=True, occluders=True)),
+                    HARDER_TRAFFIC, val_logs=40, scenery=SceneryConfig(looks=True, occluders=True)),
 }
 
 

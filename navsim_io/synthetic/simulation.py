@@ -40,14 +40,13 @@ class TrafficConfig:
     lead_brake_prob: float = 0.6     # ... that brakes hard at some point
     brake_prob: float = 0.08         # any other vehicle that brakes hard once
     start_stopped_prob: float = 0.15
-    # the share of logs that start with a cutter beside the ego (from rest, near the start of a multi-lane road); off
-    # by default: it changes the navtest's make-up, and the human stays under 92 with it (docs/synthetic_world.md)
+    # The three below are off here (no draw is spent on them then) and on in every preset (presets.HARDER_TRAFFIC;
+    # what they do to the benchmark: docs/synthetic_world.md, 'Lane changes and cut-ins', 'Jaywalkers').
+    # the share of logs that start with a cutter beside the ego (from rest, near the start of a multi-lane road)
     cut_in_prob: float = 0.0
-    # MOBIL lane changes of all traffic: off by default, like the cutters (what they do to the human's score:
-    # docs/synthetic_world.md, 'Lane changes and cut-ins')
+    # MOBIL lane changes of all traffic
     lane_changes: bool = False
-    # the share of logs with a jaywalker crossing in front of the ego away from any crosswalk (jaywalker.py); off by
-    # default like the cutters (what it does to the benchmark: docs/synthetic_world.md, 'Jaywalkers')
+    # the share of logs with a jaywalker crossing in front of the ego away from any crosswalk (jaywalker.py)
     jaywalker_prob: float = 0.0
 
 

@@ -35,6 +35,15 @@ JUNCTION_MARGIN = 2.5  # intersection polygons reach this far beyond their conne
 SIDEWALK_WIDTH = 3.0
 STOP_LINE_FROM_END = (5.0, 5.6)   # stop-line band, metres before the lane end
 CROSSWALK_FROM_END = (0.8, 4.4)   # crosswalk band, metres before the lane end
+# A bend (a node where two roads meet) is a wide corner: its roads start BEND_SETBACK_EXTRA further from the node than
+# a junction's, and the lanes that turn left round it (the outer side) hug their corner (Bezier handles
+# BEND_OUTER_HANDLE x the chord instead of a near-circular CONNECTOR_HANDLE), so the two directions' paths part at
+# the apex. With concentric lanes, a car turning right has the oncoming lane across its straight-ahead line a few
+# metres ahead, whatever its speed, and NAVSIM's TTC (a 1 s straight projection) fails every such meeting.
+CONNECTOR_HANDLE = 0.36
+TURN_HANDLE = 0.5
+BEND_SETBACK_EXTRA = 15.0
+BEND_OUTER_HANDLE = 0.55
 
 
 @dataclass(frozen=True)
@@ -269,7 +278,7 @@ def build_town(location: str, seed: int = 0, spec: TownSpec | None = None) -> To
     setback = np.zeros(len(node_xy))
     for (a, b), n in zip(edges, n_lanes):
         for v in (a, b):
-            setback[v] = max(setback[v], n * w + 7.0)
+            setback[v] = max(setback[v], n * w + 7.0 + (BEND_SETBACK_EXTRA if degree[v] == 2 else 0.0))
 
     lanes: dict[int, LaneSeg] = {}
     groups: dict[int, Group] = {}
@@ -375,9 +384,11 @@ def build_town(location: str, seed: int = 0, spec: TownSpec | None = None) -> To
                 h_out = pl.headings(out_lanes[0].centerline)[0]
                 dh = float(wrap_angle(h_out - h_in))
                 turn = "straight" if degree[v] == 2 or abs(dh) < np.radians(35) else ("left" if dh > 0 else "right")
-                movements.append((g_out, out_lanes, turn))
+                handle = TURN_HANDLE if turn != "straight" else \
+                    BEND_OUTER_HANDLE if degree[v] == 2 and dh > np.radians(35) else CONNECTOR_HANDLE
+                movements.append((g_out, out_lanes, turn, handle))
             has_straight = any(m[2] == "straight" for m in movements)
-            for g_out, out_lanes, turn in movements:
+            for g_out, out_lanes, turn, handle in movements:
                 pairs = _lane_pairs(len(in_lanes), len(out_lanes), turn, has_straight)
                 lgc = ids()
                 conn_ids, polys = [], []
@@ -387,7 +398,7 @@ def build_town(location: str, seed: int = 0, spec: TownSpec | None = None) -> To
                     t0 = src.centerline[-1] - src.centerline[-2]
                     t3 = dst.centerline[1] - dst.centerline[0]
                     t0, t3 = t0 / np.linalg.norm(t0), t3 / np.linalg.norm(t3)
-                    k = np.linalg.norm(p3 - p0) * (0.36 if turn == "straight" else 0.5)
+                    k = np.linalg.norm(p3 - p0) * handle
                     cl = pl.resample(pl.cubic_bezier(p0, p0 + t0 * k, p3 - t3 * k, p3, 80), 1.0)
                     fid = ids()
                     lb, rb = ids(), ids()
