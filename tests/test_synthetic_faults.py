@@ -118,7 +118,7 @@ def test_make_synthetic_traffic_switches_reach_the_preset():
     preset = presets.tool_preset(dict(tool.DEFAULTS, cut_ins=0.5, lane_changes=True, jaywalkers=0.2))
     default = presets.PRESETS["default"].traffic
     assert (preset.traffic.cut_in_prob, preset.traffic.lane_changes, preset.traffic.jaywalker_prob) == (0.5, True, 0.2)
-    assert dataclasses.replace(preset.traffic, cut_in_prob=0.0, lane_changes=False, jaywalker_prob=0.0) == default
+    assert dataclasses.replace(preset.traffic, cut_in_prob=0.4, lane_changes=True, jaywalker_prob=0.1) == default
     assert presets.tool_preset(dict(tool.DEFAULTS)).traffic == default
     tiny = presets.tool_preset(dict(tool.DEFAULTS, preset="tiny", jaywalkers=0))
     assert tiny.traffic == dataclasses.replace(presets.PRESETS["tiny"].traffic, jaywalker_prob=0.0)

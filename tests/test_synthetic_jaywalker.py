@@ -107,13 +107,23 @@ def test_jaywalker_steps_out_only_while_the_ego_can_still_stop():
     assert jw.walked == pytest.approx(1.5 * DT) and jw.state()[1] == 0.0
 
 
+def _straight_route(town, lane):
+    """Roadblocks from `lane`'s on, straight through the next junction (then as plan_route draws them)."""
+    conn = next(town.lanes[f] for f in lane.successors if town.lanes[f].turn == "straight")
+    after = town.lanes[conn.successors[0]]
+    return [lane.group, conn.group] + expert_mod.plan_route(town, after.fid, np.random.default_rng(3), 300.0)
+
+
 def _drive_towards(town, anticipate: bool):
-    """The expert at 10 m/s on a straight lane and a jaywalker stepping off the right kerb 40 m ahead of its front
-    bumper towards the far side. Per 0.25 s step for 8 s: the expert's speed, gap from its front bumper to the
-    pedestrian, the pedestrian's offset from the lane centre."""
-    lanes = [ln for ln in town.lanes.values() if not ln.is_connector and ln.right is None and ln.length > 90]
+    """The expert at 10 m/s on a straight single-lane road, going straight at the junction after it (lights off:
+    nothing but the walker slows it), and a jaywalker stepping off the right kerb 40 m ahead of its front bumper
+    towards the far side. Per 0.25 s step for 8 s: the expert's speed, gap from its front bumper to the pedestrian,
+    the pedestrian's offset from the lane centre."""
+    lanes = [ln for ln in town.lanes.values() if not ln.is_connector and ln.right is None and ln.left is None and
+             ln.length > 80 and len(ln.successors) > 1 and  # a junction, not a bend
+             any(town.lanes[f].turn == "straight" for f in ln.successors)]
     lane = min(lanes, key=lambda ln: float(np.max(LanePath(town, [ln.fid]).kappa)))
-    route = expert_mod.plan_route(town, lane.fid, np.random.default_rng(3), 300.0)
+    route = _straight_route(town, lane)
     ego = expert_mod.Expert(town, np.random.default_rng(4), lane.fid, 10.0, route, 10.0)
     ego.wobble = (0.0, 10.0, 0.0)
     ego.lane_offset = 0.0
@@ -141,7 +151,9 @@ def _drive_towards(town, anticipate: bool):
     return np.array(speeds), np.array(gaps), np.array(offsets)
 
 
-def test_expert_brakes_as_a_jaywalker_steps_off_the_kerb_and_stops_short_of_it(town):
+def test_expert_brakes_as_a_jaywalker_steps_off_the_kerb_and_stops_short_of_it():
+    town = build_town("us-ma-boston", 0)
+    town.signals.clear()  # this test's own town: no red light to stop for
     speeds, gaps, offsets = _drive_towards(town, anticipate=True)
     late, _, _ = _drive_towards(town, anticipate=False)
     corridor = WIDTH / 2 + 0.3 + 0.15
@@ -165,10 +177,11 @@ def test_jaywalker_log_is_deterministic(town, crossing_log):
         [[(a["track"], a["pose"].tolist(), a["speed"]) for a in f.agents] for f in again.frames]
 
 
-def test_presets_turn_jaywalkers_on_in_tiny_only():
-    assert presets.PRESETS["default"].traffic.jaywalker_prob == 0.0
-    assert presets.PRESETS["large"].traffic.jaywalker_prob == 0.0
-    assert presets.PRESETS["tiny"].traffic.jaywalker_prob > 0.0
+def test_presets_put_jaywalkers_in_a_tenth_of_the_logs_and_tiny_in_every_log():
+    assert TrafficConfig().jaywalker_prob == 0.0  # off unless a preset asks: no draw spent
+    assert presets.PRESETS["default"].traffic.jaywalker_prob == 0.1
+    assert presets.PRESETS["large"].traffic.jaywalker_prob == 0.1
+    assert presets.PRESETS["tiny"].traffic.jaywalker_prob == 1.0
 
 
 SEED = 5  # its tiny train log has a jaywalker the ego waits for

@@ -31,9 +31,9 @@ from navsim_io.synthetic.town import build_town
 from navsim_io.synthetic.writer import ROLES, _World, generate_log, log_jobs, token16
 from test_synthetic import _tree_hashes
 
-SEED = 0
+SEED = 2
 SMALL = get_preset("tiny", train_logs=1, val_logs=0, test_logs=1, frames_per_log=14)
-TRAIN_LOG = "synthetic-0_trainval_0000_las"  # has parked trucks beside its road (seed 0)
+TRAIN_LOG = "synthetic-2_trainval_0000_las"  # has parked trucks beside its road (seed 2)
 LOOK = {look.name: look for look in LOOKS}
 
 
@@ -56,10 +56,10 @@ def test_looks_and_occluders_are_byte_identical_for_one_and_two_workers(small, t
     a, b = _tree_hashes(root), _tree_hashes(tmp_path)
     assert a.keys() == b.keys() and [k for k in a if a[k] != b[k]] == []
     # what the check covered: a drawn look with its own exposure per log, shares in the statistics
-    assert {name: v["name"] for name, v in meta["looks"].items()} == {TRAIN_LOG: "day",
-                                                                      "synthetic-0_test_0000_las": "fog"}
+    assert {name: v["name"] for name, v in meta["looks"].items()} == {TRAIN_LOG: "fog",
+                                                                      "synthetic-2_test_0000_las": "day"}
     assert all(v["exposure"] != 1.0 for v in meta["looks"].values())
-    assert meta["statistics"]["navtrain"]["look"] == {"day": 1.0}
+    assert meta["statistics"]["navtrain"]["look"] == {"fog": 1.0}
     assert "occluded_lead" in meta["statistics"]["navtrain"]["share"]
 
 
@@ -317,19 +317,18 @@ def test_frame_kind_share_counts_current_frame_and_four_seconds(kind):
     assert stats["look"] == {"dusk": 1.0}
 
 
-# ------------------------------------------------------------------------------------------- default: nothing new
+# ----------------------------------------------------------------------------------- default: pinned as measured
 
 # sha256 over {path: sha256} of one default-preset log (test index 0, 14 frames, seed 0: pickle, 8 x 14 JPEGs,
-# 14 PCDs) as the generator wrote it at commit 4af84b6, before looks and occluders existed
-DEFAULT_LOG_DIGEST = "62f2264db0af6b9fdff4da71ae78645be91bb543191a29b218cc4ff0fb5b1d39"
+# 14 PCDs) as the generator writes it since the wide bends and the harder default traffic (commit 3166283), the
+# generator of the default dataset the docs' benchmark numbers were measured on: a change that breaks this test
+# changes that dataset, and those numbers must be measured again.
+DEFAULT_LOG_DIGEST = "258018dfd2af9a13fa946125c7310936cd6ea81d5f94f9cee308603befbbbfe9"
 
 
-def test_default_preset_log_is_byte_identical_to_before_looks_and_occluders(tmp_path):
+def test_default_preset_log_is_byte_identical_to_the_measured_one(tmp_path):
     preset = get_preset("default", train_logs=1, val_logs=0, test_logs=1, frames_per_log=14)
-    job = next(j for j in log_jobs(tmp_path, preset, SEED) if j.role == "test")
-    summary = generate_log(job)
-    assert summary["look"] == {"name": "day", "exposure": 1.0}
-    frames = read_log(tmp_path / "navsim_logs" / "test" / f"{job.log_name}.pkl")
-    assert not any(t == token16(SEED, job.log_name, "truck", 0) for f in frames for t in f["anns"]["track_tokens"])
+    job = next(j for j in log_jobs(tmp_path, preset, 0) if j.role == "test")
+    generate_log(job)
     digest = hashlib.sha256(json.dumps(_tree_hashes(tmp_path), sort_keys=True).encode()).hexdigest()
     assert digest == DEFAULT_LOG_DIGEST
