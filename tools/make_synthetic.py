@@ -5,10 +5,10 @@
 preset: tiny (tests, seconds) | default (the main job's data) | large (docs/synthetic_world.md has their sizes).
 train_logs / val_logs / test_logs / frames_per_log override the preset's sizes (navval, the validation split, is
 filtered from the val logs like navtest). looks=true|false / occluders=true|false turn the preset's camera looks
-and roadside occluders on or off (both off in default, on in tiny and large). cut_ins=P (the share of logs with a
-car cutting in front of the ego), lane_changes=true|false (MOBIL lane changes of the traffic) and jaywalkers=P (the
-share of logs with a pedestrian crossing ahead away from crosswalks) set the harder traffic (all off in default and
-large; cut_ins=0.6 lane_changes=true jaywalkers=1 in tiny; docs/synthetic_world.md measures them). out defaults
+and roadside occluders on or off (both on in every preset). cut_ins=P (the share of logs with a car cutting in
+front of the ego), lane_changes=true|false (MOBIL lane changes of the traffic) and jaywalkers=P (the share of logs
+with a pedestrian crossing ahead away from crosswalks) set the harder traffic (cut_ins=0.4 lane_changes=true
+jaywalkers=0.1 in default and large, 0.6 / true / 1 in tiny; docs/synthetic_world.md measures them). out defaults
 to the project's data dir ($DEMO_E2E_DATA or <repo>/data/synthetic). Same seed -> byte-identical dataset,
 whatever the number of workers. Prints the statistics that are also stored in <out>/synthetic_dataset.json.
 """
