@@ -169,8 +169,8 @@ def test_without_sideways_moves_the_expert_is_untouched(town, two_lanes):
 
 
 def test_simulated_default_log_has_no_lane_targets_and_unchanged_expert(monkeypatch):
-    """With cutters and MOBIL off (TrafficConfig's defaults) no vehicle moves sideways: the expert's lead is always plain
-    lead_on_path's and its log is the same with the anticipation replaced by it."""
+    """With cutters and MOBIL off (TrafficConfig's defaults) no vehicle moves sideways: the expert's lead is always
+    plain lead_on_path's and its log is the same with the anticipation replaced by it."""
     town = build_town("us-nv-las-vegas-strip", 0)
     cfg = TrafficConfig()
     trace = simulate_log(town, np.random.default_rng([0, 1, 0]), 16, lambda kind, i: f"{kind}{i}", cfg)

@@ -154,8 +154,9 @@ class Preset:
 # so the default's 64 test logs give >= 500 navtest scenes from >= 30 logs; navval is the same filter on 16 held-out
 # trainval logs (model choices are made there, never on navtest).
 # The traffic of the default and large worlds: cutters in 40 % of the logs, MOBIL lane changes of all traffic and a
-# jaywalker in 10 % of the logs, the smallest shares that put every scenario kind (cut-in, occluded lead, junction
-# turn, lane change, ...) at >= 5 % of the default navtest (docs/synthetic_world.md, 'Measured').
+# jaywalker in 10 % of the logs; with cutters at 0.3 the default navtest had 4.6 % cut-in scenes, at 0.4 every
+# scenario kind (cut-in, occluded lead, junction turn, lane change, ...) is >= 5 % (docs/synthetic_world.md,
+# 'Measured').
 HARDER_TRAFFIC = TrafficConfig(cut_in_prob=0.4, lane_changes=True, jaywalker_prob=0.1)
 PRESETS = {
     "tiny": Preset("tiny", 1, 1, 30, (144, 256), (36, 64), LidarSpec(rings=16, azimuth_steps=360, max_range=60.0),

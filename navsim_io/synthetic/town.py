@@ -40,10 +40,10 @@ CROSSWALK_FROM_END = (0.8, 4.4)   # crosswalk band, metres before the lane end
 # BEND_OUTER_HANDLE x the chord instead of a near-circular CONNECTOR_HANDLE), so the two directions' paths part at
 # the apex. With concentric lanes, a car turning right has the oncoming lane across its straight-ahead line a few
 # metres ahead, whatever its speed, and NAVSIM's TTC (a 1 s straight projection) fails every such meeting.
-CONNECTOR_HANDLE = 0.36
-TURN_HANDLE = 0.5
-BEND_SETBACK_EXTRA = 15.0
-BEND_OUTER_HANDLE = 0.55
+CONNECTOR_HANDLE = 0.36     # Bezier handle / chord of a straight-through connector (about a circular arc)
+TURN_HANDLE = 0.5           # ... of a junction turn
+BEND_SETBACK_EXTRA = 15.0   # m
+BEND_OUTER_HANDLE = 0.55    # ... of a bend's left-turning (outer) connector
 
 
 @dataclass(frozen=True)
