@@ -24,7 +24,7 @@ def _bends(town):
     out = {}
     for node in {ln.node for ln in town.lanes.values() if ln.is_connector}:
         conns = [ln for ln in town.lanes.values() if ln.is_connector and ln.node == node]
-        if len({ln.arm for ln in conns}) != 2 or town.groups[conns[0].group].intersection is None:
+        if len({ln.arm for ln in conns}) != 2:
             continue
         turns = {c.fid: float(np.arctan2(np.sin(d), np.cos(d))) for c in conns
                  for d in [pl.headings(c.centerline)[-1] - pl.headings(c.centerline)[0]]}
