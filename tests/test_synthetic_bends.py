@@ -58,10 +58,8 @@ def _projection_hits(inner, outer) -> tuple[int, int]:
     return hits, tested
 
 
-def _all_hits(monkeypatch=None, **constants) -> tuple[int, int, int]:
-    if monkeypatch is not None:
-        for name, value in constants.items():
-            monkeypatch.setattr(town_mod, name, value)
+def _all_hits() -> tuple[int, int, int]:
+    """(projections touching an oncoming lane, projections tested, bends) over the four towns of seed 0."""
     hits = tested = bends = 0
     for location in LOCATIONS:
         town = build_town(location, 0)
@@ -78,8 +76,9 @@ def test_right_turns_round_a_bend_keep_the_ttc_projection_off_the_oncoming_lanes
     assert bends >= 8  # the grid corners of the four towns of seed 0
     # concentric lanes round the same corners (the geometry before wide bends)
     with monkeypatch.context() as patch:
-        old_hits, old_tested, _ = _all_hits(patch, BEND_SETBACK_EXTRA=0.0,
-                                            BEND_OUTER_HANDLE=town_mod.CONNECTOR_HANDLE)
+        patch.setattr(town_mod, "BEND_SETBACK_EXTRA", 0.0)
+        patch.setattr(town_mod, "BEND_OUTER_HANDLE", town_mod.CONNECTOR_HANDLE)
+        old_hits, old_tested, _ = _all_hits()
     assert old_hits / old_tested > 0.1  # seed 0: 106 of 924
     assert hits / tested < 0.01          # seed 0: none of 2012
 

@@ -158,15 +158,16 @@ class Preset:
 # scenario kind (cut-in, occluded lead, junction turn, lane change, ...) is >= 5 % (docs/synthetic_world.md,
 # 'Measured').
 HARDER_TRAFFIC = TrafficConfig(cut_in_prob=0.4, lane_changes=True, jaywalker_prob=0.1)
+SCENERY_ON = SceneryConfig(looks=True, occluders=True)  # every preset has the looks and the occluders
 PRESETS = {
     "tiny": Preset("tiny", 1, 1, 30, (144, 256), (36, 64), LidarSpec(rings=16, azimuth_steps=360, max_range=60.0),
                    TrafficConfig(pedestrians=40, lane_changes=True, cut_in_prob=0.6, jaywalker_prob=1.0), val_logs=1,
-                   scenery=SceneryConfig(looks=True, occluders=True)),  # tests cover them
+                   scenery=SCENERY_ON),
     "default": Preset("default", 48, 64, 40, (270, 480), (90, 160), LidarSpec(rings=16, azimuth_steps=400,
                                                                               max_range=64.0),
-                      HARDER_TRAFFIC, val_logs=16, scenery=SceneryConfig(looks=True, occluders=True)),
+                      HARDER_TRAFFIC, val_logs=16, scenery=SCENERY_ON),
     "large": Preset("large", 160, 120, 60, (360, 640), (144, 256), LidarSpec(rings=32, azimuth_steps=1024),
-                    HARDER_TRAFFIC, val_logs=40, scenery=SceneryConfig(looks=True, occluders=True)),
+                    HARDER_TRAFFIC, val_logs=40, scenery=SCENERY_ON),
 }
 
 
